@@ -1,0 +1,360 @@
+"""Profiles: every parameter of the paper plus what a product needs, validated by Pydantic.
+
+A profile is a TOML file under ``profiles/`` (``indoor``, ``outdoor``) or anywhere else.  It may
+``extends = "indoor"`` (a name or a path relative to the file); the child's tables are merged
+into the parent's recursively, keys in the child win.  Unknown keys are rejected everywhere.
+Units are in the field names; ranges are checked.  Sources of the paper's values are in
+``../shared/design/method.md`` (section numbers in the comments of the shipped profiles).
+
+Loading raises :class:`ProfileError` whose ``errors`` list holds ``(dotted.field.path, reason)``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+NonNeg = Annotated[float, Field(ge=0.0)]
+Pos = Annotated[float, Field(gt=0.0)]
+Unit = Annotated[float, Field(ge=0.0, le=1.0)]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+# --------------------------------------------------------------------------- link / autopilot
+class LinkConfig(_Section):
+    """The MAVLink link to PX4 through MAVSDK."""
+
+    connect_url: str = "udpin://0.0.0.0:14540"  # udpin://, udpout://, serial:///dev/ttyX:921600
+    autopilot_timeout_s: Pos = 10.0  # wait this long for a PX4 heartbeat at start-up
+    telemetry_rate_hz: Annotated[float, Field(gt=0.0, le=1000.0)] = 200.0  # attitude, rates, IMU
+    telemetry_stale_s: Pos = 0.2  # newest attitude / rate sample older than this = stale
+    heartbeat_lost_s: Pos = 3.0  # MAVSDK's own disconnect detection (fixed at 3 s by MAVSDK)
+    command_timeout_s: Pos = 3.0  # offboard start / stop / arm calls
+
+    @model_validator(mode="after")
+    def _url_scheme(self) -> "LinkConfig":
+        if not self.connect_url.startswith(("udpin://", "udpout://", "udp://", "tcpin://", "tcpout://", "tcp://", "serial://")):
+            raise ValueError(f"connect_url {self.connect_url!r}: scheme must be udpin://, udpout://, tcp*:// or serial://")
+        return self
+
+
+# --------------------------------------------------------------------------- camera
+class CameraConfig(_Section):
+    """Pinhole camera fixed to the body.  Method.md section 4: Arducam IMX477 at 544x960, 60 Hz."""
+
+    source: str = "sim"  # /dev/videoN, "gst:<pipeline>", a video file, an image folder, "sim://host:port"
+    width_px: Annotated[int, Field(gt=0, le=8192)] = 960
+    height_px: Annotated[int, Field(gt=0, le=8192)] = 544
+    rate_hz: Annotated[float, Field(gt=0.0, le=1000.0)] = 60.0
+    fx_px: Pos = 600.0
+    fy_px: Pos = 600.0
+    cx_px: NonNeg = 480.0
+    cy_px: NonNeg = 272.0
+    # Camera optical axis pitched UP from the body x axis (positive = looking up), degrees.
+    mount_pitch_deg: Annotated[float, Field(ge=-90.0, le=90.0)] = 0.0
+    stale_s: Pos = 0.5  # no new frame for this long = camera loss
+
+    @model_validator(mode="after")
+    def _principal_point_inside(self) -> "CameraConfig":
+        if not (0 <= self.cx_px <= self.width_px):
+            raise ValueError("cx_px must lie inside the image width")
+        if not (0 <= self.cy_px <= self.height_px):
+            raise ValueError("cy_px must lie inside the image height")
+        return self
+
+
+# --------------------------------------------------------------------------- perception
+class PerceptionConfig(_Section):
+    """The class-agnostic detector (method.md section 1)."""
+
+    backend: Literal["embedded", "fastsam", "onnx", "oracle"] = "embedded"
+    weights_path: str = ""  # fastsam: .pt / .safetensors; onnx: .onnx (relative to the profile file)
+    model_size: Literal["s", "x"] = "s"
+    input_width_px: Annotated[int, Field(gt=0, le=4096)] = 960  # network / proposal input
+    input_height_px: Annotated[int, Field(gt=0, le=4096)] = 544
+    feature_input_width_px: Annotated[int, Field(gt=0, le=4096)] = 480  # embedded backbone input
+    feature_input_height_px: Annotated[int, Field(gt=0, le=4096)] = 272
+    score_threshold: Unit = 0.25
+    nms_iou_threshold: Unit = 0.7
+    max_detections: Annotated[int, Field(gt=0, le=100000)] = 300
+    masked_refeed: bool = True  # the paper's target-masked second image in the same batch
+    device: str = "cpu"  # "cpu", "cuda", "cuda:0"
+    threads: Annotated[int, Field(ge=0, le=256)] = 0  # torch threads, 0 = leave torch's default
+    oracle_noise_px: NonNeg = 2.0  # oracle backend: std of the noise added to the true box
+
+
+# --------------------------------------------------------------------------- tracker
+class EkfConfig(_Section):
+    """Constant-velocity box EKF with gyro compensation (method.md section 2)."""
+
+    q_diag: Annotated[list[NonNeg], Field(min_length=6, max_length=6)] = [0.01, 0.01, 0.01, 0.01, 0.1, 0.1]
+    r_diag: Annotated[list[Pos], Field(min_length=4, max_length=4)] = [0.5, 0.5, 0.5, 0.5]
+    initial_velocity_var_px2ps2: Pos = 100.0
+    use_gyro: bool = True
+
+
+class TrackerConfig(_Section):
+    """The multi-layered tracker (method.md section 2)."""
+
+    lambda_iou: NonNeg = 3.0
+    lambda_ekf: NonNeg = 3.0
+    lambda_map: NonNeg = 4.0
+    memory_alpha: Unit = 0.9  # F_mem <- alpha F_mem + (1 - alpha) F_target
+    accept_score_min: NonNeg = 1.0  # best combined score below this: no association this frame
+    reacquire_score_min: NonNeg = 2.4  # while coasting, a box must score this much to re-acquire
+    coast_timeout_s: Pos = 2.0  # coasting longer than this = lost
+    gate_centre_factor: NonNeg = 3.0  # candidate boxes: centre within this many box sizes of the prediction
+    ekf: EkfConfig = EkfConfig()
+
+
+# --------------------------------------------------------------------------- controller
+class StandoffConfig(_Section):
+    """Beyond the paper: regulate the approach from the target's apparent size and its growth."""
+
+    target_height_frac: Annotated[float, Field(gt=0.0, le=1.0)] = 0.35  # desired box height / image height
+    gain_size_mps2: NonNeg = 4.0  # forward accel per unit of relative size error
+    min_time_to_contact_s: Pos = 2.0  # brake when h / (dh/dt) falls below this
+    speed_max_mps: Pos = 2.0  # bound on the estimated closing speed
+
+
+class ControllerConfig(_Section):
+    """The model-free visual controller (method.md section 3)."""
+
+    mode: Literal["paper", "standoff"] = "standoff"
+    mass_kg: Pos = 1.3
+    pitch_accel_mps2: NonNeg = 0.5  # a-bar_theta: 0.5 indoor, 5 outdoor
+    beta: Unit = 0.15  # complementary filter on the forward acceleration
+    kp_phi: NonNeg = 0.05  # lateral, on e_w (px) -> m/s^2
+    kd_phi: NonNeg = 0.001
+    kp_tau: NonNeg = 0.08  # vertical, on e_h
+    kd_tau: NonNeg = 0.00025
+    kp_psi: NonNeg = 0.095  # yaw, on e_w
+    kd_psi: NonNeg = 0.0004
+    hover_thrust_01: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.5  # PX4 MPC_THR_HOVER
+    thrust_min_01: Unit = 0.1
+    thrust_max_01: Unit = 0.9
+    tilt_max_deg: Annotated[float, Field(gt=0.0, le=60.0)] = 25.0
+    yaw_rate_max_degps: Annotated[float, Field(gt=0.0, le=400.0)] = 60.0
+    rate_hz: Annotated[float, Field(gt=0.0, le=1000.0)] = 100.0  # setpoint loop
+    derivative_filter_s: NonNeg = 0.05  # low-pass time constant on the image-error derivatives
+    coast_decay_s: Pos = 0.5  # forward push decays with this time constant while coasting
+    lateral_accel_max_mps2: Pos = 3.0  # bound on the lateral / vertical correction
+    standoff: StandoffConfig = StandoffConfig()
+
+    @model_validator(mode="after")
+    def _thrust_range(self) -> "ControllerConfig":
+        if not self.thrust_min_01 < self.hover_thrust_01 < self.thrust_max_01:
+            raise ValueError("need thrust_min_01 < hover_thrust_01 < thrust_max_01")
+        return self
+
+
+# --------------------------------------------------------------------------- safety / flight
+class SafetyConfig(_Section):
+    """The app's own watchdog and what it does when things go wrong."""
+
+    command_max_age_s: Pos = 0.1  # a command older than this is never sent: hand back to PX4
+    offboard_request: Literal["auto", "pilot"] = "auto"  # "pilot": wait for the pilot to switch
+    pre_offboard_stream_s: Pos = 1.5  # stream setpoints this long before asking for OFFBOARD
+    level_out_s: NonNeg = 1.0  # on LOST: level at hover thrust this long, then hand back
+    arm: bool = False  # arm the vehicle before OFFBOARD (the simulator does; a real drone: pilot)
+    exit_when_done: bool = False  # after hand-back, exit instead of waiting for a new prompt
+
+
+class PromptConfig(_Section):
+    """How an operator picks the target: the live view / JSON API, and --prompt."""
+
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 8765  # 0 = any free port
+    token: str = ""  # required in X-Companion-Token when not bound to loopback
+    liveview_enabled: bool = True
+    liveview_max_fps: Annotated[float, Field(gt=0.0, le=60.0)] = 10.0
+    liveview_jpeg_quality: Annotated[int, Field(ge=10, le=100)] = 70
+    max_body_bytes: Annotated[int, Field(gt=0, le=1 << 20)] = 4096
+    max_requests_per_s: Annotated[float, Field(gt=0.0)] = 20.0
+
+    @model_validator(mode="after")
+    def _token_off_loopback(self) -> "PromptConfig":
+        if self.host not in ("127.0.0.1", "localhost", "::1") and not self.token:
+            raise ValueError("a token is required when the prompt server is bound off loopback")
+        return self
+
+
+class RecordConfig(_Section):
+    """Flight recording for replay."""
+
+    enabled: bool = False
+    dir: str = "recordings"
+    frame_every: Annotated[int, Field(ge=1)] = 1  # keep every n-th processed frame
+    jpeg_quality: Annotated[int, Field(ge=10, le=100)] = 90
+    rotate_mb: Annotated[float, Field(gt=0.0)] = 256.0
+
+
+class SimConfig(_Section):
+    """Simulator noise and rates (used by `companion sim` and the mock PX4 peer)."""
+
+    gyro_noise_radps: NonNeg = 0.003
+    accel_noise_mps2: NonNeg = 0.05
+    attitude_noise_rad: NonNeg = 0.002
+    physics_dt_s: Annotated[float, Field(gt=0.0, le=0.02)] = 0.005
+    camera_rate_hz: Annotated[float, Field(gt=0.0, le=240.0)] = 30.0  # renderer rate (may be < camera.rate_hz)
+    camera_mount_pitch_deg: Annotated[float, Field(ge=-90.0, le=90.0)] = 0.0
+    offboard_loss_timeout_s: NonNeg = 1.0  # PX4 COM_OF_LOSS_T
+    offboard_loss_action: Literal["position", "altitude", "hold", "land"] = "hold"
+
+
+class Profile(_Section):
+    name: str = "unnamed"
+    description: str = ""
+    link: LinkConfig = LinkConfig()
+    camera: CameraConfig = CameraConfig()
+    perception: PerceptionConfig = PerceptionConfig()
+    tracker: TrackerConfig = TrackerConfig()
+    controller: ControllerConfig = ControllerConfig()
+    safety: SafetyConfig = SafetyConfig()
+    prompt: PromptConfig = PromptConfig()
+    record: RecordConfig = RecordConfig()
+    sim: SimConfig = SimConfig()
+    # Where the profile was loaded from (not a TOML key: set by the loader).
+    source_path: str | None = Field(default=None, exclude=True)
+
+    def with_overrides(self, overrides: dict[str, Any]) -> "Profile":
+        """A copy with dotted-path overrides applied and re-validated: {"link.connect_url": ...}."""
+        data = self.model_dump(mode="python")
+        for dotted, value in overrides.items():
+            node = data
+            parts = dotted.split(".")
+            for p in parts[:-1]:
+                node = node.setdefault(p, {})
+            node[parts[-1]] = value
+        try:
+            prof = Profile.model_validate(data)
+        except ValidationError as e:
+            raise ProfileError(self.source_path or "<overrides>", _flatten(e)) from None
+        return prof.model_copy(update={"source_path": self.source_path})
+
+
+# --------------------------------------------------------------------------- loading
+class ProfileError(Exception):
+    """A profile that cannot be used.  ``errors`` is a list of (dotted.path, reason)."""
+
+    def __init__(self, file: str | os.PathLike, errors: list[tuple[str, str]]):
+        self.file = str(file)
+        self.errors = errors
+        super().__init__("\n".join(f"{self.file}: {p}: {r}" for p, r in errors))
+
+    def lines(self) -> list[str]:
+        return [f"{self.file}: {p}: {r}" for p, r in self.errors]
+
+
+def shipped_profiles_dir() -> Path:
+    env = os.environ.get("COMPANION_PROFILES_DIR")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parent.parent / "profiles"
+
+
+def resolve_profile_path(name_or_path: str | os.PathLike, relative_to: Path | None = None) -> Path:
+    s = str(name_or_path)
+    p = Path(s)
+    if p.suffix == ".toml" or os.sep in s or "/" in s:
+        if not p.is_absolute() and relative_to is not None:
+            p = relative_to / p
+        return p
+    return shipped_profiles_dir() / f"{s}.toml"
+
+
+def _flatten(e: ValidationError) -> list[tuple[str, str]]:
+    out = []
+    for err in e.errors():
+        path = ".".join(str(x) for x in err["loc"]) or "<root>"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key"
+        out.append((path, msg))
+    return out
+
+
+def _merge(base: dict, child: dict) -> dict:
+    out = dict(base)
+    for k, v in child.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _load_raw(path: Path, chain: tuple[Path, ...]) -> dict:
+    rp = path.resolve()
+    if rp in chain:
+        cycle = " -> ".join(str(c) for c in (*chain, rp))
+        raise ProfileError(chain[0], [("extends", f"extends cycle: {cycle}")])
+    if not path.is_file():
+        where = chain[-1] if chain else path
+        field = "extends" if chain else "<file>"
+        raise ProfileError(where, [(field, f"profile file not found: {path}")])
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise ProfileError(path, [("<toml>", f"TOML syntax error: {e}")]) from None
+    except UnicodeDecodeError as e:
+        raise ProfileError(path, [("<file>", f"not UTF-8 text: {e}")]) from None
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data
+    if not isinstance(parent, str) or not parent:
+        raise ProfileError(path, [("extends", "must be a profile name or a path string")])
+    base = _load_raw(resolve_profile_path(parent, path.parent), (*chain, rp))
+    return _merge(base, data)
+
+
+def load_profile(name_or_path: str | os.PathLike) -> Profile:
+    """Load, merge ``extends`` chains and validate a profile.  Raises :class:`ProfileError`."""
+    path = resolve_profile_path(name_or_path)
+    data = _load_raw(path, ())
+    try:
+        prof = Profile.model_validate(data)
+    except ValidationError as e:
+        raise ProfileError(path, _flatten(e)) from None
+    return prof.model_copy(update={"source_path": str(path)})
+
+
+def profile_to_toml(profile: Profile) -> str:
+    """The resolved profile as TOML text (for `companion profile show`)."""
+    data = profile.model_dump(mode="json")
+
+    def fmt(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        return repr(v)
+
+    lines: list[str] = []
+
+    def emit(prefix: str, d: dict) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict) and v is not None}
+        tables = {k: v for k, v in d.items() if isinstance(v, dict)}
+        if prefix:
+            lines.append(f"\n[{prefix}]")
+        for k, v in scalars.items():
+            lines.append(f"{k} = {fmt(v)}")
+        for k, v in tables.items():
+            emit(f"{prefix}.{k}" if prefix else k, v)
+
+    emit("", data)
+    return "\n".join(lines).lstrip() + "\n"
