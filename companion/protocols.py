@@ -1,0 +1,78 @@
+"""The seams between the stages: small protocols that the app depends on, and nothing else.
+
+Implementations live in ``perception/``, ``tracking/``, ``control/``, ``io/`` and ``operator/``.
+All of them are synchronous and pure except the camera and the autopilot link; the asyncio app
+only moves messages between them (perception runs in a worker thread).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from companion.messages import AttitudeThrust, Detections, Frame, ImuSample, TargetEstimate
+
+
+@runtime_checkable
+class Perception(Protocol):
+    """Frame -> class-agnostic detections with appearance features.
+
+    ``mask_box_xywh_px``: the box whose target-masked copy of the frame is batched with the frame
+    (the paper's masked re-feed); its feature comes back as ``Detections.target_feature``.
+    Called from a worker thread, one frame at a time.
+    """
+
+    name: str
+
+    def process(self, frame: Frame, mask_box_xywh_px: np.ndarray | None = None) -> Detections: ...
+
+
+@runtime_checkable
+class TargetTracker(Protocol):
+    """The multi-layered single-target tracker (method.md section 2)."""
+
+    def select_point(self, detections: Detections, x_px: float, y_px: float) -> TargetEstimate:
+        """Start tracking the box nearest to the clicked point (state IDLE if none)."""
+        ...
+
+    def select_box(self, box_xywh_px: np.ndarray, detections: Detections | None = None) -> TargetEstimate: ...
+
+    def predict(self, t_s: float, gyro_frd_radps: np.ndarray | None) -> TargetEstimate:
+        """EKF prediction to ``t_s`` (at IMU rate), gyro-compensated when rates are given."""
+        ...
+
+    def update(self, detections: Detections) -> TargetEstimate:
+        """Associate this frame's detections (EKF update when a box is accepted)."""
+        ...
+
+    def mask_box(self) -> np.ndarray | None:
+        """The box to mask in the next frame's re-feed (None when idle)."""
+        ...
+
+    def release(self) -> None: ...
+
+
+@runtime_checkable
+class CommandSource(Protocol):
+    """Target estimate + newest IMU sample -> an attitude/thrust setpoint (not yet sanitised)."""
+
+    def step(self, estimate: TargetEstimate | None, imu: ImuSample, t_s: float) -> AttitudeThrust: ...
+
+    def reset(self) -> None: ...
+
+
+class AppObserver(Protocol):
+    """Gets every message the app handles (recorder, live view).  Must never block: queue and return."""
+
+    def on_frame(self, frame: Frame) -> None: ...
+
+    def on_detections(self, frame: Frame, detections: Detections) -> None: ...
+
+    def on_estimate(self, estimate: TargetEstimate) -> None: ...
+
+    def on_imu(self, imu: ImuSample) -> None: ...
+
+    def on_command(self, command: AttitudeThrust, sent_t_s: float) -> None: ...
+
+    def on_state(self, old: str, new: str, reason: str, t_s: float) -> None: ...
