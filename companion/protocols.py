@@ -76,3 +76,22 @@ class AppObserver(Protocol):
     def on_command(self, command: AttitudeThrust, sent_t_s: float) -> None: ...
 
     def on_state(self, old: str, new: str, reason: str, t_s: float) -> None: ...
+
+
+@runtime_checkable
+class CameraSource(Protocol):
+    """A camera that keeps only its newest frame (no backlog).  Capture runs in its own thread.
+
+    ``latest()`` never blocks; it returns the newest frame not yet returned, else None.
+    ``ended`` turns True when the source is exhausted or lost (an image folder's end is a loss).
+    ``dropped`` counts frames overwritten before anyone took them.
+    """
+
+    ended: bool
+    dropped: int
+
+    def start(self) -> None: ...
+
+    def latest(self) -> Frame | None: ...
+
+    def close(self) -> None: ...
