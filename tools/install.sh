@@ -20,7 +20,9 @@ if [ "${COMPANION_NO_APT:-0}" != "1" ] && [ "$(id -u)" = "0" ] && command -v apt
 fi
 
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
-PIP=".venv/bin/python -m pip"
+PIP="quiet .venv/bin/python -m pip"
+# pip warns once per package about this machine's extra local indexes: keep the log readable.
+quiet() { "$@" 2>&1 | { grep -v "is ignored: it is neither a file nor a directory" || true; }; return "${PIPESTATUS[0]}"; }
 # torch==2.13.0 (CPU) is pinned in pyproject.toml: an unpinned torch would pull a CUDA build.
 $PIP install -q -e ".[dev,sim,onnx]"
 
