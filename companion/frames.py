@@ -235,3 +235,27 @@ class PinholeCamera:
 
     def horizontal_fov_rad(self) -> float:
         return 2.0 * math.atan2(0.5 * self.width_px, self.fx_px)
+
+
+# --------------------------------------------------------------------------- headings
+def wrap_pi(angle_rad: float) -> float:
+    """An angle wrapped to [-pi, pi)."""
+    return (float(angle_rad) + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def yaw_of_rot(R_body_to_world: np.ndarray) -> float:
+    """ZYX yaw (heading of the body x axis projected on the horizontal plane) of a body->world
+    rotation.  For FRD->NED it is PX4's yaw (clockwise from North); for FLU->ENU it is the paper's
+    yaw (counter-clockwise from East)."""
+    R = np.asarray(R_body_to_world, dtype=float)
+    return math.atan2(R[1, 0], R[0, 0])
+
+
+def yaw_enu_from_ned(yaw_ned_rad: float) -> float:
+    """PX4 yaw (clockwise from North, NED) -> the paper's yaw (counter-clockwise from East, ENU)."""
+    return wrap_pi(0.5 * math.pi - float(yaw_ned_rad))
+
+
+def yaw_ned_from_enu(yaw_enu_rad: float) -> float:
+    """The paper's yaw (ENU) -> PX4 yaw (NED).  The same map as :func:`yaw_enu_from_ned`."""
+    return wrap_pi(0.5 * math.pi - float(yaw_enu_rad))
