@@ -1,0 +1,247 @@
+"""A 1.3 kg quadrotor on rotorpy's rigid body, motors and drag, flown by an emulation of PX4's
+multicopter attitude loop.
+
+Promises (PX4 frames: world NED, body FRD, q [w, x, y, z] FRD->NED; rotorpy works in ENU/FLU with
+[x, y, z, w] quaternions and is converted at this edge only):
+
+* thrust: force = thrust_01 / hover_thrust_01 * m * g along -body z (px4.md), so the profile's hover
+  thrust holds altitude exactly;
+* attitude: PX4's ``AttitudeControl`` law -- reduced (tilt-first) attitude, yaw de-weighted by
+  ``MC_YAW_WEIGHT``, rate setpoint = 2 sign(qe_w) imag(qe) * P, per-axis rate limits;
+* rate loop: a first-order response of ``rate_tau_s`` (PX4's PID rate loop is about 20 ms),
+  realised through rotorpy's ``cmd_ctbr`` (body-rate P gain 1 / tau) on top of its motor lag;
+* ground: the plane z_ned = 0.  Touching it faster than ``crash_speed_mps`` or tilted more than
+  ``crash_tilt_deg`` is a crash: ``crashed`` turns True, the motors stop and stay stopped (a
+  crash is reported, never hidden).  An external check (walls, the target) may call
+  :meth:`RotorpyVehicle.crash`.
+
+:meth:`state` is the truth; :meth:`measured` adds the profile's sensor noise (what telemetry sends).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+
+from companion.frames import (
+    M_ENU_NED,
+    M_FLU_FRD,
+    quat_conj,
+    quat_mul,
+    quat_normalize,
+    quat_to_rot,
+    quat_wxyz_from_xyzw,
+    quat_xyzw_from_wxyz,
+    rot_to_quat,
+)
+from companion.sim.vehicle import VehicleState
+
+# PX4 defaults (release parameters; px4.md).
+MC_ROLL_P = 6.5
+MC_PITCH_P = 6.5
+MC_YAW_P = 2.8
+MC_YAW_WEIGHT = 0.4
+RATE_MAX_RADPS = np.radians([220.0, 220.0, 200.0])
+
+
+def quat_between(src: np.ndarray, dst: np.ndarray, eps: float = 1e-5) -> np.ndarray:
+    """Shortest rotation taking vector src to dst (matrix::Quaternion(src, dst) in PX4)."""
+    cr = np.cross(src, dst)
+    dt = float(np.dot(src, dst))
+    if np.linalg.norm(cr) < eps and dt < 0:
+        a = np.abs(src)
+        axis = np.eye(3)[int(np.argmin(a))]
+        cr = np.cross(src, axis)
+        q = np.array([0.0, *cr])
+    else:
+        q = np.array([dt + math.sqrt(np.dot(src, src) * np.dot(dst, dst)), *cr])
+    return q / np.linalg.norm(q)
+
+
+def px4_rate_setpoint(q: np.ndarray, q_sp: np.ndarray, gains=(MC_ROLL_P, MC_PITCH_P, MC_YAW_P),
+                      yaw_weight: float = MC_YAW_WEIGHT, rate_max=RATE_MAX_RADPS) -> np.ndarray:
+    """PX4 AttitudeControl::update: body-rate setpoint (FRD, rad/s) from attitude q to setpoint q_sp."""
+    q = np.asarray(q, float)
+    qd = np.asarray(q_sp, float)
+    e_z = quat_to_rot(q)[:, 2]
+    e_z_d = quat_to_rot(qd)[:, 2]
+    qd_red = quat_between(e_z, e_z_d)
+    if abs(qd_red[1]) > 1 - 1e-5 or abs(qd_red[2]) > 1 - 1e-5:
+        qd_red = qd  # thrust vectors opposite: the full attitude is the reduced one
+    else:
+        qd_red = quat_mul(qd_red, q)  # world-frame reduced desired attitude
+    q_mix = quat_mul(quat_conj(qd_red), qd)
+    if q_mix[0] < 0:
+        q_mix = -q_mix
+    w = min(1.0, max(-1.0, q_mix[0]))
+    z = min(1.0, max(-1.0, q_mix[3]))
+    qd = quat_mul(qd_red, np.array([math.cos(yaw_weight * math.acos(w)), 0.0, 0.0, math.sin(yaw_weight * math.asin(z))]))
+    qe = quat_mul(quat_conj(q), qd)
+    if qe[0] < 0:
+        qe = -qe
+    rate = 2.0 * qe[1:] * np.asarray(gains, float)
+    return np.clip(rate, -np.asarray(rate_max), np.asarray(rate_max))
+
+
+def scaled_hummingbird_params(mass_kg: float = 1.3) -> dict:
+    """rotorpy's hummingbird, mass and inertia scaled to ``mass_kg`` (same geometry and rotors:
+    thrust / weight 3.9 at 1.3 kg)."""
+    from rotorpy.vehicles.hummingbird_params import quad_params
+
+    p = copy.deepcopy(quad_params)
+    s = mass_kg / p["mass"]
+    p["mass"] = mass_kg
+    for k in ("Ixx", "Iyy", "Izz", "Ixy", "Iyz", "Ixz"):
+        p[k] = p[k] * s
+    return p
+
+
+class RotorpyVehicle:
+    """Implements :class:`companion.sim.vehicle.Vehicle`."""
+
+    def __init__(self, *, mass_kg: float = 1.3, hover_thrust_01: float = 0.5,
+                 position_ned_m=(0.0, 0.0, -1.7), yaw_rad: float = 0.0, rate_tau_s: float = 0.02,
+                 gyro_noise_radps: float = 0.0, accel_noise_mps2: float = 0.0, attitude_noise_rad: float = 0.0,
+                 crash_speed_mps: float = 1.0, crash_tilt_deg: float = 60.0, seed: int = 0,
+                 integrator: str = "RK23"):
+        from rotorpy.vehicles.multirotor import Multirotor
+
+        self.mass_kg = float(mass_kg)
+        self.hover_thrust_01 = float(hover_thrust_01)
+        self.rate_tau_s = float(rate_tau_s)
+        self.crash_speed_mps = float(crash_speed_mps)
+        self.crash_tilt_rad = math.radians(crash_tilt_deg)
+        self.noise = (float(gyro_noise_radps), float(accel_noise_mps2), float(attitude_noise_rad))
+        self._rng = np.random.default_rng(seed)
+        params = scaled_hummingbird_params(mass_kg)
+        params["k_w"] = 1.0 / self.rate_tau_s
+        self._params = params
+        g = 9.81  # rotorpy's gravity: use the same value so that hover is exact
+        self._g = g
+        w_hover = math.sqrt(self.mass_kg * g / (params["num_rotors"] * params["k_eta"]))
+        q_ned = np.array([math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2)])
+        self._rp_state = {
+            "x": M_ENU_NED @ np.asarray(position_ned_m, float),
+            "v": np.zeros(3),
+            "q": self._q_flu_enu_xyzw(q_ned),
+            "w": np.zeros(3),
+            "wind": np.zeros(3),
+            "rotor_speeds": np.full(4, w_hover),
+        }
+        self._mr = Multirotor(params, initial_state=self._rp_state, control_abstraction="cmd_ctbr",
+                              aero=True, enable_ground=False, integrator_kwargs={"method": integrator})
+        self._t = 0.0
+        self._specific_force_frd = np.array([0.0, 0.0, -g])
+        self._on_ground = False
+        self.crashed = False
+        self.crash_reason = ""
+        self.last_rate_sp_frd = np.zeros(3)
+        self.last_thrust_n = self.mass_kg * g
+
+    # ------------------------------------------------------------------ frame edges
+    @staticmethod
+    def _q_flu_enu_xyzw(q_frd_ned: np.ndarray) -> np.ndarray:
+        R = M_ENU_NED @ quat_to_rot(q_frd_ned) @ M_FLU_FRD
+        return quat_xyzw_from_wxyz(rot_to_quat(R))
+
+    @staticmethod
+    def _q_frd_ned(q_flu_enu_xyzw: np.ndarray) -> np.ndarray:
+        R = M_ENU_NED @ quat_to_rot(quat_wxyz_from_xyzw(q_flu_enu_xyzw)) @ M_FLU_FRD
+        return rot_to_quat(R)
+
+    # ------------------------------------------------------------------ protocol
+    def state(self) -> VehicleState:
+        s = self._rp_state
+        return VehicleState(
+            t_s=self._t,
+            position_ned_m=M_ENU_NED @ s["x"],
+            velocity_ned_mps=M_ENU_NED @ s["v"],
+            q_frd_to_ned=self._q_frd_ned(s["q"]),
+            omega_frd_radps=M_FLU_FRD @ s["w"],
+            specific_force_frd_mps2=self._specific_force_frd.copy(),
+            on_ground=self._on_ground,
+            crashed=self.crashed,
+        )
+
+    def measured(self) -> VehicleState:
+        """The state as the autopilot's sensors report it: gyro, accel and attitude noise added."""
+        st = self.state()
+        gn, an, qn = self.noise
+        r = self._rng
+        if gn:
+            st.omega_frd_radps = st.omega_frd_radps + r.normal(0.0, gn, 3)
+        if an:
+            st.specific_force_frd_mps2 = st.specific_force_frd_mps2 + r.normal(0.0, an, 3)
+        if qn:
+            dq = np.array([1.0, *(0.5 * r.normal(0.0, qn, 3))])
+            st.q_frd_to_ned = quat_normalize(quat_mul(st.q_frd_to_ned, dq))
+        return st
+
+    def crash(self, reason: str) -> None:
+        """Declare a crash (ground, wall, target): the motors stop for good."""
+        if not self.crashed:
+            self.crashed = True
+            self.crash_reason = reason
+
+    def step(self, dt_s: float, q_sp_frd_to_ned: np.ndarray, thrust_01: float) -> VehicleState:
+        dt_s = float(dt_s)
+        if dt_s <= 0:
+            return self.state()
+        s = self._rp_state
+        v_before = s["v"].copy()
+        if self.crashed:
+            # Wreck: no thrust, rests on the ground.
+            s = dict(s, v=np.zeros(3), w=np.zeros(3), rotor_speeds=np.zeros(4))
+            s["x"] = s["x"].copy()
+            s["x"][2] = max(0.0, s["x"][2])
+            self._rp_state = s
+            self._t += dt_s
+            self._specific_force_frd = quat_to_rot(self._q_frd_ned(s["q"])).T @ np.array([0.0, 0.0, -self._g])
+            self._on_ground = True
+            return self.state()
+        q = self._q_frd_ned(s["q"])
+        q_sp = np.asarray(q_sp_frd_to_ned, float)
+        thrust = float(np.clip(thrust_01, 0.0, 1.0))
+        if not np.all(np.isfinite(q_sp)) or np.linalg.norm(q_sp) < 1e-6 or not math.isfinite(thrust):
+            q_sp, thrust = q, 0.0
+        rate_sp = px4_rate_setpoint(q, quat_normalize(q_sp))
+        self.last_rate_sp_frd = rate_sp
+        self.last_thrust_n = thrust / self.hover_thrust_01 * self.mass_kg * self._g
+        control = {"cmd_thrust": self.last_thrust_n, "cmd_w": M_FLU_FRD @ rate_sp}
+        s = self._mr.step(s, control, dt_s)
+        self._t += dt_s
+        # Ground plane z_enu = 0.
+        if s["x"][2] <= 0.0:
+            vz = float(s["v"][2])
+            tilt = math.acos(max(-1.0, min(1.0, quat_to_rot(quat_wxyz_from_xyzw(s["q"]))[2, 2])))
+            if -vz > self.crash_speed_mps or tilt > self.crash_tilt_rad:
+                self.crash(f"hit the ground at {-vz:.1f} m/s, tilt {math.degrees(tilt):.0f} deg")
+            s["x"][2] = 0.0
+            s["v"] = np.where(np.arange(3) == 2, max(0.0, s["v"][2]), 0.3 * s["v"])
+            self._on_ground = True
+        else:
+            self._on_ground = False
+        self._rp_state = s
+        a_enu = (s["v"] - v_before) / dt_s
+        f_enu = a_enu + np.array([0.0, 0.0, self._g])  # specific force = a - g
+        R_flu_enu = quat_to_rot(quat_wxyz_from_xyzw(s["q"]))
+        self._specific_force_frd = M_FLU_FRD @ (R_flu_enu.T @ f_enu)
+        return self.state()
+
+
+def make(profile=None, **kwargs) -> RotorpyVehicle:
+    """Factory for ``--vehicle companion.sim.rotorpy_vehicle:make``: the profile's mass, hover thrust
+    and sensor noise; keyword arguments override (position_ned_m, yaw_rad, seed, ...)."""
+    cfg: dict = {}
+    if profile is not None:
+        cfg.update(
+            mass_kg=profile.controller.mass_kg,
+            hover_thrust_01=profile.controller.hover_thrust_01,
+            gyro_noise_radps=profile.sim.gyro_noise_radps,
+            accel_noise_mps2=profile.sim.accel_noise_mps2,
+            attitude_noise_rad=profile.sim.attitude_noise_rad,
+        )
+    cfg.update(kwargs)
+    return RotorpyVehicle(**cfg)
