@@ -1,0 +1,146 @@
+"""The tracker: initialisation, association among distractors, coasting, re-acquisition, LOST, bad inputs."""
+
+import numpy as np
+
+from companion.config import TrackerConfig
+from companion.messages import Detections, TrackState
+from companion.protocols import TargetTracker
+from companion.tracking import Tracker
+
+RNG = np.random.default_rng(1)
+D = 32
+F_TARGET = RNG.normal(size=D)
+F_TARGET /= np.linalg.norm(F_TARGET)
+
+
+def _feat(base=None, noise=0.05):
+    f = (RNG.normal(size=D) if base is None else base + noise * RNG.normal(size=D))
+    return f / np.linalg.norm(f)
+
+
+def _dets(t, seq, boxes, feats=None, size=(640, 480), target_feature=None, mask_box=None):
+    b = np.asarray(boxes, np.float32).reshape(-1, 4)
+    f = None if feats is None else np.asarray(feats, np.float32).reshape(len(b), -1)
+    return Detections(t_s=t, frame_seq=seq, image_size_wh_px=size, boxes_xywh_px=b,
+                      scores=np.ones(len(b), np.float32), features=f, target_feature=target_feature,
+                      mask_box_xywh_px=mask_box)
+
+
+def _target(k):  # moves right 4 px per frame
+    return np.array([100.0 + 4 * k, 200.0, 40.0, 60.0])
+
+
+def test_protocol_and_point_selection():
+    tr = Tracker(TrackerConfig(), None)
+    assert isinstance(tr, TargetTracker)
+    boxes = [[10, 10, 20, 20], _target(0), [300, 300, 50, 50]]
+    est = tr.select_point(_dets(0.0, 0, boxes), 125.0, 225.0)
+    assert est.state == TrackState.TRACKING
+    np.testing.assert_allclose(est.box_xywh_px, _target(0))
+    assert tr.mask_box() is not None
+
+
+def test_bad_prompts_and_inputs_give_defined_results():
+    tr = Tracker(TrackerConfig(), None)
+    assert tr.select_point(_dets(0.0, 0, [[10, 10, 20, 20]]), 700.0, 10.0).state == TrackState.IDLE  # outside
+    assert tr.select_point(_dets(0.0, 0, [[10, 10, 20, 20]]), -1.0, 10.0).state == TrackState.IDLE
+    assert tr.select_point(_dets(0.0, 0, [[10, 10, 20, 20]]), float("nan"), 10.0).state == TrackState.IDLE
+    assert tr.select_point(Detections.empty(0.0, 0, (640, 480)), 10.0, 10.0).state == TrackState.IDLE
+    assert tr.select_point(_dets(0.0, 0, [[np.nan, 10, 20, 20]]), 10.0, 10.0).state == TrackState.IDLE
+    assert tr.mask_box() is None
+    assert tr.update(_dets(0.1, 1, [[10, 10, 20, 20]])).state == TrackState.IDLE
+    assert tr.predict(0.2, np.zeros(3)).state == TrackState.IDLE
+    assert tr.select_box(np.array([np.nan, 0, 1, 1])).state == TrackState.IDLE
+    assert tr.select_box(np.array([0, 0, -1, 1])).state == TrackState.IDLE
+    # Tracking: NaN boxes are never chosen, empty detections coast, NaN gyro is ignored.
+    tr.select_box(_target(0), _dets(0.0, 0, [_target(0)]))
+    est = tr.update(_dets(0.1, 1, [[np.nan, np.nan, np.nan, np.nan], _target(1)]))
+    assert est.state == TrackState.TRACKING
+    np.testing.assert_allclose(est.measured_box_xywh_px, _target(1))
+    est = tr.update(Detections.empty(0.2, 2, (640, 480)))
+    assert est.state == TrackState.COASTING and est.measured_box_xywh_px is None
+    est = tr.predict(0.25, np.array([np.nan, 0.0, 0.0]))
+    assert np.all(np.isfinite(est.box_xywh_px))
+    # Features of the wrong shape are ignored rather than raising.
+    bad = Detections(t_s=0.3, frame_seq=3, image_size_wh_px=(640, 480), boxes_xywh_px=np.array([_target(3)], np.float32),
+                     scores=np.ones(1, np.float32), features=np.ones((5, 3), np.float32))
+    assert tr.update(bad).state in (TrackState.TRACKING, TrackState.COASTING)
+    tr.release()
+    assert tr.mask_box() is None and tr.predict(1.0, None).state == TrackState.IDLE
+
+
+def test_tracks_among_distractors_with_jitter_and_misses():
+    tr = Tracker(TrackerConfig(), None)
+    d0 = _dets(0.0, 0, [_target(0), [400, 100, 40, 60]], [_feat(F_TARGET), _feat()])
+    tr.select_point(d0, 120.0, 230.0)
+    hits = 0
+    for k in range(1, 40):
+        t = 0.1 * k
+        tr.predict(t - 0.05, None)
+        tb = _target(k) + RNG.normal(scale=1.5, size=4) * [1, 1, 0.5, 0.5]
+        boxes = [tb, _target(k) + [45, 0, 0, 0], [400, 100, 40, 60]]  # a look-alike right beside
+        feats = [_feat(F_TARGET), _feat(), _feat()]
+        if k % 7 == 0:  # detector missed the target
+            boxes, feats = boxes[1:], feats[1:]
+        est = tr.update(_dets(t, k, boxes, feats))
+        if k % 7 and est.state == TrackState.TRACKING:
+            assert np.abs(est.measured_box_xywh_px[0] - _target(k)[0]) < 10
+            hits += 1
+    assert hits >= 30
+    assert est.state == TrackState.TRACKING
+
+
+def test_hidden_target_is_coasted_then_reacquired_by_appearance():
+    cfg = TrackerConfig(coast_timeout_s=2.0)
+    tr = Tracker(cfg, None)
+    tr.select_point(_dets(0.0, 0, [_target(0)], [_feat(F_TARGET)]), 120.0, 230.0)
+    for k in range(1, 10):
+        tr.update(_dets(0.1 * k, k, [_target(k), [500, 50, 40, 60]], [_feat(F_TARGET), _feat()]))
+    # Hidden for 8 frames (0.8 s): a distractor stays visible.
+    for k in range(10, 18):
+        est = tr.update(_dets(0.1 * k, k, [[500, 50, 40, 60]], [_feat()]))
+        assert est.state == TrackState.COASTING
+        assert est.since_update_s > 0
+    # It reappears off its predicted path (no IOU with the prediction), beside a look-alike
+    # distractor that does overlap the prediction: appearance decides.
+    pred = tr.predict(1.8, None).box_xywh_px
+    reappear = pred + [60.0, 30.0, 0, 0]
+    decoy = pred + [5.0, 0.0, 0, 0]
+    est = tr.update(_dets(1.8, 18, [decoy, reappear], [_feat(), _feat(F_TARGET)]))
+    assert est.state == TrackState.TRACKING
+    np.testing.assert_allclose(est.measured_box_xywh_px, reappear)
+
+
+def test_lost_after_timeout_and_reacquired_anywhere():
+    tr = Tracker(TrackerConfig(coast_timeout_s=1.0), None)
+    tr.select_point(_dets(0.0, 0, [_target(0)], [_feat(F_TARGET)]), 120.0, 230.0)
+    tr.update(_dets(0.1, 1, [_target(1)], [_feat(F_TARGET)]))
+    assert tr.update(Detections.empty(0.5, 2, (640, 480))).state == TrackState.COASTING
+    assert tr.predict(1.0, None).state == TrackState.COASTING
+    assert tr.predict(1.2, None).state == TrackState.LOST  # 1.1 s since the last association
+    assert tr.update(_dets(1.3, 3, [[600, 20, 10, 10]], [_feat()])).state == TrackState.LOST  # not it
+    far = np.array([20.0, 400.0, 40.0, 60.0])
+    est = tr.update(_dets(1.4, 4, [[600, 20, 10, 10], far], [_feat(), _feat(F_TARGET)]))
+    assert est.state == TrackState.TRACKING
+    np.testing.assert_allclose(est.measured_box_xywh_px, far)
+
+
+def test_masked_refeed_feeds_the_memory():
+    tr = Tracker(TrackerConfig(memory_alpha=0.5), None)
+    tr.select_point(_dets(0.0, 0, [_target(0)], [_feat(F_TARGET, 0.0)]), 120.0, 230.0)
+    other = _feat()
+    d = _dets(0.1, 1, [_target(1)], [_feat()], target_feature=other.astype(np.float32), mask_box=_target(1))
+    tr.update(d)
+    expect = 0.5 * F_TARGET + 0.5 * other
+    np.testing.assert_allclose(tr.memory.vector, expect / np.linalg.norm(expect), atol=1e-5)
+
+
+def test_predict_at_imu_rate_is_gyro_compensated():
+    from companion.frames import PinholeCamera
+    cam = PinholeCamera(600, 600, 320, 240, 640, 480)
+    tr = Tracker(TrackerConfig(), cam)
+    tr.select_box(np.array([300.0, 220.0, 40.0, 40.0]), _dets(0.0, 0, [[300, 220, 40, 40]]))
+    for i in range(1, 21):
+        est = tr.predict(0.01 * i, np.array([0.0, 0.0, 0.5]))  # yaw right: the scene moves left
+    assert est.box_xywh_px[0] < 300.0 - 50.0
+    assert est.state == TrackState.TRACKING
