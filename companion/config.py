@@ -127,6 +127,12 @@ class StandoffConfig(_Section):
     gain_size_mps2: NonNeg = 4.0  # forward accel per unit of relative size error
     min_time_to_contact_s: Pos = 2.0  # brake when h / (dh/dt) falls below this
     speed_max_mps: Pos = 2.0  # bound on the estimated closing speed
+    gain_rate_mps: NonNeg = 4.0  # damping: forward accel per unit of (growth rate / size ratio), 1/s -> m/s^2
+    accel_max_mps2: Pos = 2.0  # bound on the stand-off forward / backward acceleration
+    range_error_max: Pos = 4.0  # clip of the normalised range error d/d* - 1 (far away = no bigger push)
+    size_noise_px: Pos = 2.0  # std of the measured box height, for the ln-size Kalman filter
+    rate_process_noise: Pos = 1.0  # process noise of that filter's growth rate (1/s^3)
+    assumed_target_height_m: NonNeg = 0.0  # prior target height for a metric speed bound; 0 = unknown
 
 
 class ControllerConfig(_Section):
@@ -151,6 +157,8 @@ class ControllerConfig(_Section):
     derivative_filter_s: NonNeg = 0.05  # low-pass time constant on the image-error derivatives
     coast_decay_s: Pos = 0.5  # forward push decays with this time constant while coasting
     lateral_accel_max_mps2: Pos = 3.0  # bound on the lateral / vertical correction
+    px4_yaw_p: Pos = 2.8  # PX4 MC_YAW_P: turns the yaw offset psi_d - psi into a yaw rate (rate limit)
+    derivative_reset_dt_s: Pos = 0.25  # a gap longer than this restarts the error derivatives
     standoff: StandoffConfig = StandoffConfig()
 
     @model_validator(mode="after")
