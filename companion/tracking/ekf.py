@@ -42,13 +42,21 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from companion.frames import PinholeCamera
 
+_NMAX = 3.0
 _H = np.hstack([np.eye(4), np.zeros((4, 2))])
 
 
 def rotation_flow_and_jacobian(centre_px: np.ndarray, omega_cam: np.ndarray, cam: PinholeCamera):
-    """Flow (f_u, f_v) px/s at the centre, and its 2x2 derivative w.r.t. the centre (1/s)."""
-    xn = (centre_px[0] - cam.cx_px) / cam.fx_px
-    yn = (centre_px[1] - cam.cy_px) / cam.fy_px
+    """Flow (f_u, f_v) px/s at the centre, and its 2x2 derivative w.r.t. the centre (1/s).
+
+    A box predicted far outside the view (|x_n| or |y_n| > ``_NMAX``) gets the flow of the nearest
+    point at that limit (and a zero derivative): beyond it the far-point model means nothing and
+    the flow would grow quadratically while coasting.
+    """
+    xr = (centre_px[0] - cam.cx_px) / cam.fx_px
+    yr = (centre_px[1] - cam.cy_px) / cam.fy_px
+    xn = min(max(xr, -_NMAX), _NMAX)
+    yn = min(max(yr, -_NMAX), _NMAX)
     wx, wy, wz = float(omega_cam[0]), float(omega_cam[1]), float(omega_cam[2])
     fu = cam.fx_px * (xn * yn * wx - (1 + xn * xn) * wy + yn * wz)
     fv = cam.fy_px * ((1 + yn * yn) * wx - xn * yn * wy - xn * wz)
@@ -56,6 +64,10 @@ def rotation_flow_and_jacobian(centre_px: np.ndarray, omega_cam: np.ndarray, cam
     b = (cam.fx_px / cam.fy_px) * (xn * wx + wz)
     c = -(cam.fy_px / cam.fx_px) * (yn * wy + wz)
     d = 2 * yn * wx - xn * wy
+    if xn != xr:
+        a = c = 0.0
+    if yn != yr:
+        b = d = 0.0
     return np.array([fu, fv]), np.array([[a, b], [c, d]])
 
 
@@ -124,6 +136,7 @@ class BoxEkf:
     def predict(self, dt_s: float, gyro_frd_radps: np.ndarray | None = None) -> None:
         if not self.initialised or not (dt_s > 0.0) or not math.isfinite(dt_s):
             return
+        self._good = self.kf.x.reshape(6).copy()
         w = self.omega_cam(gyro_frd_radps)
         n = max(1, int(math.ceil(dt_s / self.max_step_s))) if w is not None else 1
         h = dt_s / n
@@ -135,6 +148,7 @@ class BoxEkf:
             self.kf.x = xn.reshape(6, 1)
             self.kf.P = F @ self.kf.P @ F.T + Q
         self._keep_size_positive()
+        self._keep_finite()
 
     def update(self, box_xywh_px: np.ndarray) -> None:
         z = np.asarray(box_xywh_px, dtype=float).reshape(4, 1)
@@ -145,6 +159,15 @@ class BoxEkf:
             return
         self.kf.update(z, HJacobian=lambda _x: _H, Hx=lambda x: _H @ x, R=self._R)
         self._keep_size_positive()
+
+    def _keep_finite(self) -> None:
+        """Never let a runaway prediction poison the filter: cap the covariance, restart if NaN."""
+        if not (np.all(np.isfinite(self.kf.x)) and np.all(np.isfinite(self.kf.P))):
+            self.init(self._good[:4], np.zeros(2))
+            return
+        np.clip(self.kf.x, -1e6, 1e6, out=self.kf.x)
+        if float(np.max(np.abs(self.kf.P))) > 1e12:
+            self.kf.P = np.diag(np.minimum(np.diag(self.kf.P), 1e12))
 
     def _keep_size_positive(self) -> None:
         x = self.kf.x

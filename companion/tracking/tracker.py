@@ -96,7 +96,8 @@ class Tracker:
             self.ekf.predict(dt, gyro)
             self._t = t_s
         if self.state in (TrackState.TRACKING, TrackState.COASTING) and self._t_update is not None:
-            if self.state == TrackState.COASTING and self._t - self._t_update > self.cfg.coast_timeout_s:
+            # No association for longer than the timeout (frames stopped, or coasting) = lost.
+            if self._t - self._t_update > self.cfg.coast_timeout_s:
                 self.state = TrackState.LOST
 
     # ------------------------------------------------------------------ protocol
