@@ -279,3 +279,30 @@ async def test_stream_sends_annotated_jpegs_and_drops_for_slow_viewers(srv):
     assert dec.shape == (H, W, 3)
     writer.close()
     assert lv.encoded < 49  # frames were skipped, not queued
+
+
+async def _cli(*argv: str) -> tuple[int, str]:
+    import sys
+
+    p = await asyncio.create_subprocess_exec(sys.executable, "-m", "companion", *argv,
+                                             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT)
+    out, _ = await asyncio.wait_for(p.communicate(), 60)
+    return p.returncode, out.decode()
+
+
+async def test_cli_prompt_and_release(srv):
+    s, calls = await srv(token="tok")
+    url = f"http://127.0.0.1:{s.port}"
+    rc, out = await _cli("prompt", "120", "80", "--url", url, "--token", "tok")
+    assert rc == 0 and "accepted" in out
+    rc, out = await _cli("prompt", "10", "20", "30", "40", "--url", url, "--token", "tok")
+    assert rc == 0
+    rc, out = await _cli("prompt", "5000", "80", "--url", url, "--token", "tok")
+    assert rc == 1 and "outside_frame" in out
+    rc, out = await _cli("release", "--url", url)
+    assert rc == 1 and "token_missing" in out
+    rc, out = await _cli("release", "--url", url, "--token", "tok")
+    assert rc == 0
+    assert calls.calls == [("point", 120.0, 80.0), ("box", (10.0, 20.0, 30.0, 40.0)), ("release",)]
+    rc, out = await _cli("release", "--url", "http://127.0.0.1:1")
+    assert rc == 2 and "cannot reach" in out
