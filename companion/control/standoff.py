@@ -1,0 +1,116 @@
+"""Stand-off approach from the camera alone (beyond the paper).
+
+The paper's constant forward push a_bar never stops approaching.  Here a_bar becomes a regulator
+on what a monocular camera measures without knowing the target's size:
+
+* its apparent height h (px) against the stand-off height h* = target_height_frac * H:
+  rho = h / h*, so that d / d* = 1 / rho (d = range, d* = stand-off range, both unknown);
+* its rate of growth eta = d ln h / dt (1/s) = closing speed / range = 1 / time-to-contact.
+
+With e = d/d* - 1 = 1/rho - 1 (normalised range error) and de/dt = -eta / rho, the law is a PD on
+normalised range, plus two bounds:
+
+    a_bar = k_s e - k_r eta / rho                          (k_s: gain_size_mps2, k_r: gain_rate_mps)
+            - k_r max(0, eta - 1/TTC_min) / rho            (time to contact never below TTC_min)
+            - k_v max(0, v_hat - v_max)                    (only with an assumed target height)
+
+clipped to +-accel_max_mps2.  v_hat = eta * d_hat with d_hat = f_y H_assumed / h, used only when
+``assumed_target_height_m`` > 0 (a prior, e.g. 1.7 m for a person): without it the speed is bounded
+in relative terms by the time-to-contact limit alone.  ln h and eta come from a small
+constant-velocity Kalman filter on ln h fed with the chosen detection's height, so the rate is
+not a raw difference of noisy boxes.  Units: m/s^2 out, forward along body x (FLU).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+SPEED_GAIN_1PS = 1.5  # k_v: braking per m/s over the speed bound
+
+
+class LogSizeFilter:
+    """Kalman filter on x = [ln h, d ln h / dt] with white-jerk-like process noise ``q``."""
+
+    def __init__(self, q: float = 1.0):
+        self.q = float(q)
+        self.reset()
+
+    def reset(self) -> None:
+        self.x = np.zeros(2)
+        self.P = np.diag([1.0, 1.0])
+        self.t_s: float | None = None
+
+    @property
+    def ready(self) -> bool:
+        return self.t_s is not None
+
+    def predict(self, t_s: float) -> None:
+        if self.t_s is None:
+            return
+        dt = t_s - self.t_s
+        if dt <= 0.0:
+            return
+        F = np.array([[1.0, dt], [0.0, 1.0]])
+        Q = self.q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+        self.x = F @ self.x
+        self.P = F @ self.P @ F.T + Q
+        self.t_s = t_s
+
+    def update(self, t_s: float, h_px: float, sigma_px: float) -> None:
+        z = math.log(max(h_px, 1.0))
+        r = (sigma_px / max(h_px, 1.0)) ** 2
+        if self.t_s is None:
+            self.x = np.array([z, 0.0])
+            self.P = np.diag([r, 0.25])  # growth rate unknown: +-0.5 /s
+            self.t_s = t_s
+            return
+        self.predict(t_s)
+        H = np.array([1.0, 0.0])
+        S = float(H @ self.P @ H) + r
+        K = self.P @ H / S
+        self.x = self.x + K * (z - self.x[0])
+        self.P = (np.eye(2) - np.outer(K, H)) @ self.P
+
+
+class StandoffRegulator:
+    """a_bar (m/s^2, forward) from the target's apparent height; see the module doc."""
+
+    def __init__(self, cfg, image_height_px: int, fy_px: float):
+        self.cfg = cfg
+        self.h_star_px = cfg.target_height_frac * float(image_height_px)
+        self.fy_px = float(fy_px)
+        self.filter = LogSizeFilter(cfg.rate_process_noise)
+        self._last_key = None
+
+    def reset(self) -> None:
+        self.filter.reset()
+        self._last_key = None
+
+    def step(self, t_s: float, h_px: float, key) -> tuple[float, dict]:
+        """``h_px``: the newest measured box height; ``key`` changes when it is a new measurement
+        (the frame sequence number): otherwise the filter only predicts."""
+        c = self.cfg
+        if key != self._last_key or not self.filter.ready:
+            self.filter.update(t_s, h_px, c.size_noise_px)
+            self._last_key = key
+        else:
+            self.filter.predict(t_s)
+        h = math.exp(float(self.filter.x[0]))
+        eta = float(self.filter.x[1])
+        rho = max(h / self.h_star_px, 1e-3)
+        e = float(np.clip(1.0 / rho - 1.0, -0.75, c.range_error_max))
+        a = c.gain_size_mps2 * e - c.gain_rate_mps * eta / rho
+        eta_max = 1.0 / c.min_time_to_contact_s
+        a -= c.gain_rate_mps * max(0.0, eta - eta_max) / rho
+        v_hat = math.nan
+        if c.assumed_target_height_m > 0.0:
+            d_hat = self.fy_px * c.assumed_target_height_m / h
+            v_hat = eta * d_hat
+            a -= SPEED_GAIN_1PS * max(0.0, v_hat - c.speed_max_mps)
+        a = float(np.clip(a, -c.accel_max_mps2, c.accel_max_mps2))
+        info = {"standoff_rho": rho, "standoff_e": e, "eta_1ps": eta,
+                "ttc_s": (1.0 / eta) if eta > 1e-6 else math.inf, "closing_speed_mps": v_hat,
+                "a_bar_mps2": a}
+        return a, info

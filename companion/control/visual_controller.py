@@ -1,0 +1,184 @@
+"""VisualController: the paper's law (``law.py``) made safe to fly, as a CommandSource.
+
+``step(estimate, imu, t_s)`` runs at IMU rate (100 Hz) on the tracker's predicted box and returns
+an :class:`AttitudeThrust` for PX4 (q FRD->NED, thrust 0..1).  What it promises:
+
+* TRACKING: the law, with tilt (on f_d), thrust range, lateral/vertical correction and yaw-rate
+  limits (the yaw offset psi_d - psi is bounded by yaw_rate_max / MC_YAW_P).  ``mode`` "paper":
+  a_bar = pitch_accel_mps2 (constant push); "standoff": a_bar from :mod:`standoff`.
+* COASTING: the forward push decays as exp(-t_coast / coast_decay_s); lateral, vertical and yaw
+  corrections keep running on the EKF prediction but never exceed, per axis, the magnitude they
+  had at the last TRACKING step.
+* LOST, IDLE or no estimate: level at hover thrust on the current heading (source "level-out").
+* Non-finite IMU / estimate / result: the same level/hover command with source "fallback" and
+  ``info["reason"]``; nothing non-finite ever leaves ``step``.
+* The error derivatives restart (value 0) on the first step, on any track-state change (so a
+  re-acquisition never spikes) and after a gap longer than derivative_reset_dt_s.
+
+``info`` carries the diagnostics for plots: e_w_px, e_h_px, s_y_px, de_w_pxps, de_h_pxps,
+a_bar_mps2, a_theta_mps2, a_y_mps2, a_z_mps2, tau_d_N, psi_d_rad (ENU), yaw_offset_rad, tilt_d_deg...
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from companion.control import law
+from companion.control.standoff import StandoffRegulator
+from companion.frames import (
+    PinholeCamera,
+    euler_zyx_from_quat,
+    quat_from_euler_zyx,
+    quat_to_rot,
+    rot_frd_ned_to_flu_enu,
+    tilt_rad,
+    yaw_of_rot,
+)
+from companion.messages import AttitudeThrust, ImuSample, TargetEstimate, TrackState
+
+
+class VisualController:
+    """CommandSource for the app's 100 Hz loop (see the module doc)."""
+
+    def __init__(self, cfg, camera: PinholeCamera):
+        self.cfg = cfg
+        self.camera = camera
+        self.mode: str = cfg.mode
+        self.gains = law.Gains(cfg.kp_phi, cfg.kd_phi, cfg.kp_tau, cfg.kd_tau, cfg.kp_psi, cfg.kd_psi)
+        self.standoff = StandoffRegulator(cfg.standoff, camera.height_px, camera.fy_px)
+        self._yaw_ned_last = 0.0
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        self.a_theta = 0.0  # a_hat_theta, the filtered forward push (m/s^2)
+        self._reset_derivatives()
+        self._t_last: float | None = None
+        self._state_last: TrackState | None = None
+        self._last_tracked = (0.0, 0.0, 0.0, 0.0)  # a_bar, a_y, a_z, yaw offset at the last TRACKING step
+        self._coast_start: float | None = None
+        self.standoff.reset()
+
+    def _reset_derivatives(self) -> None:
+        self._e_prev: tuple[float, float] | None = None
+        self._de = (0.0, 0.0)
+
+    # ------------------------------------------------------------------ helpers
+    def _level(self, t_s: float, source: str, reason: str, q: np.ndarray | None = None) -> AttitudeThrust:
+        """Level at hover thrust on the current (else the last known) heading."""
+        yaw = self._yaw_ned_last
+        if q is not None and np.all(np.isfinite(q)) and np.linalg.norm(q) > 1e-6:
+            yaw = euler_zyx_from_quat(q)[2]
+        self.a_theta = 0.0
+        self._reset_derivatives()
+        self._coast_start = None
+        self.standoff.reset()
+        return AttitudeThrust(t_s=float(t_s) if math.isfinite(t_s) else 0.0,
+                              q_frd_to_ned=quat_from_euler_zyx(0.0, 0.0, yaw),
+                              thrust_01=float(self.cfg.hover_thrust_01), source=source,
+                              info={"reason": reason, "mode": self.mode})
+
+    # ------------------------------------------------------------------ the step
+    def step(self, estimate: TargetEstimate | None, imu: ImuSample, t_s: float) -> AttitudeThrust:
+        try:
+            return self._step(estimate, imu, t_s)
+        except (ValueError, FloatingPointError, ZeroDivisionError, np.linalg.LinAlgError) as e:
+            self._state_last = None
+            return self._level(t_s, "fallback", f"controller error: {e}")
+
+    def _step(self, estimate: TargetEstimate | None, imu: ImuSample, t_s: float) -> AttitudeThrust:
+        cfg = self.cfg
+        q = np.asarray(imu.q_frd_to_ned, dtype=float)
+        if not (math.isfinite(t_s) and q.shape == (4,) and np.all(np.isfinite(q)) and np.linalg.norm(q) > 1e-6):
+            self._state_last = None
+            return self._level(t_s, "fallback", "imu attitude or time not finite")
+        roll, theta_frd, yaw_ned = euler_zyx_from_quat(q)
+        self._yaw_ned_last = yaw_ned
+
+        state = None if estimate is None else estimate.state
+        if state is None or state in (TrackState.LOST, TrackState.IDLE):
+            self._state_last = state
+            self._t_last = t_s
+            return self._level(t_s, "level-out", "no target" if state is None else f"target {state.value}", q)
+        box = np.asarray(estimate.box_xywh_px, dtype=float)
+        if box.shape != (4,) or not np.all(np.isfinite(box)) or box[2] <= 0 or box[3] <= 0:
+            self._state_last = None
+            return self._level(t_s, "fallback", "target box not finite or empty", q)
+
+        # ---- time step and derivative restarts
+        dt = None if self._t_last is None else t_s - self._t_last
+        restart = (dt is None or dt > cfg.derivative_reset_dt_s or dt < 0.0 or state != self._state_last)
+        if restart:
+            self._reset_derivatives()
+        self._t_last = t_s
+        nominal = 1.0 / cfg.rate_hz
+        dt_yaw = nominal if (dt is None or restart) else min(max(dt, 0.0), 2.0 * nominal)
+
+        # ---- image errors (the paper's setpoint, pitch-compensated)
+        R_enu = rot_frd_ned_to_flu_enu(quat_to_rot(q))
+        psi = yaw_of_rot(R_enu)
+        s = law.pitch_compensated_setpoint(self.camera, theta_frd)
+        p = estimate.centre_px
+        e_w, e_h = law.image_errors(s, p)
+        if self._e_prev is None:
+            de_w, de_h = 0.0, 0.0
+        else:
+            de_w = law.filtered_derivative(self._e_prev[0], e_w, self._de[0], dt, cfg.derivative_filter_s)
+            de_h = law.filtered_derivative(self._e_prev[1], e_h, self._de[1], dt, cfg.derivative_filter_s)
+        self._e_prev, self._de = (e_w, e_h), (de_w, de_h)
+
+        # ---- forward push a_bar
+        info: dict = {}
+        if state == TrackState.COASTING:
+            if self._state_last != TrackState.COASTING or self._coast_start is None:
+                self._coast_start = t_s - max(0.0, float(estimate.since_update_s))
+            t_coast = t_s - self._coast_start
+            a_bar = self._last_tracked[0] * math.exp(-t_coast / cfg.coast_decay_s)
+            info["t_coast_s"] = t_coast
+        else:
+            self._coast_start = None
+            if self.mode == "standoff":
+                mb = estimate.measured_box_xywh_px
+                mb = np.asarray(mb, dtype=float) if mb is not None else box
+                h_px = float(mb[3]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[3] > 0) else float(box[3])
+                key = estimate.frame_seq if estimate.frame_seq >= 0 else tuple(np.round(mb, 3))
+                a_bar, sinfo = self.standoff.step(t_s, h_px, key)
+                info.update(sinfo)
+            else:
+                a_bar = cfg.pitch_accel_mps2
+        self._state_last = state
+        self.a_theta = law.complementary_filter(self.a_theta, a_bar, cfg.beta)
+
+        # ---- force, thrust, yaw, attitude
+        a = law.body_acceleration(self.a_theta, e_w, de_w, e_h, de_h, self.gains, cfg.lateral_accel_max_mps2)
+        yaw_max = math.radians(cfg.yaw_rate_max_degps) / cfg.px4_yaw_p
+        psi_d = law.desired_yaw(psi, e_w, de_w, self.gains, dt_yaw, yaw_max)
+        yaw_off = math.remainder(psi_d - psi, 2 * math.pi)
+        if state == TrackState.COASTING:
+            _, ay0, az0, yo0 = self._last_tracked
+            a[1] = float(np.clip(a[1], -abs(ay0), abs(ay0)))
+            a[2] = float(np.clip(a[2], -abs(az0), abs(az0)))
+            yaw_off = float(np.clip(yaw_off, -abs(yo0), abs(yo0)))
+            psi_d = psi + yaw_off
+        else:
+            self._last_tracked = (a_bar, float(a[1]), float(a[2]), yaw_off)
+        f_d = law.desired_force(cfg.mass_kg, R_enu, a)
+        f_lim = law.limit_force_tilt(f_d, math.radians(cfg.tilt_max_deg), mass_kg=cfg.mass_kg)
+        tau_d = law.thrust_along_body_z(f_lim, R_enu)
+        thrust = law.normalized_thrust(tau_d, cfg.mass_kg, cfg.hover_thrust_01, cfg.thrust_min_01, cfg.thrust_max_01)
+        R_d = law.desired_rotation(f_lim, psi_d)
+        q_d = law.px4_attitude(R_d)
+        if not (np.all(np.isfinite(q_d)) and math.isfinite(thrust)):
+            self._state_last = None
+            return self._level(t_s, "fallback", "law produced a non-finite command", q)
+
+        info.update({
+            "mode": self.mode, "state": state.value, "e_w_px": e_w, "e_h_px": e_h, "s_y_px": s[1],
+            "de_w_pxps": de_w, "de_h_pxps": de_h, "a_bar_mps2": a_bar, "a_theta_mps2": self.a_theta,
+            "a_y_mps2": float(a[1]), "a_z_mps2": float(a[2]), "tau_d_N": tau_d, "psi_rad": psi,
+            "psi_d_rad": psi_d, "yaw_offset_rad": yaw_off, "theta_frd_rad": theta_frd,
+            "tilt_d_deg": math.degrees(tilt_rad(q_d)), "derivative_restart": restart,
+        })
+        return AttitudeThrust(t_s=t_s, q_frd_to_ned=q_d, thrust_01=thrust, source="visual", info=info)
