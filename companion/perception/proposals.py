@@ -1,0 +1,143 @@
+"""Weight-free class-agnostic object proposals (OpenCV): MSER regions + Canny contour boxes.
+
+Measured choice (system.md): MSER on gray with delta 1 and max_area raised to 1/4 of the frame,
+plus bounding boxes of external contours of Canny edge maps at three thresholds, computed at a
+reduced long side (480 px).  No NMS: it throws away the right box when scores are weak.
+When a prior box (the previous / mask box) is given, proposals are gated to it (centre within
+3 box sizes, area 1/4..4x) and a native-resolution search of a window around it is added.
+
+Boxes are (x, y, w, h) float32 in pixels of the image passed in.  Scores in [0, 1] are an
+objectness cue: the share of the box's border ring that lies on (dilated) edges, i.e. how well
+the box is outlined by image contours.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+CANNY_THRESHOLDS = ((50, 150), (100, 200), (25, 75))
+GATE_CENTRE_FACTOR = 3.0
+GATE_AREA_RATIO = 4.0
+WINDOW_FACTOR = 4.0  # the native window is this many prior-box sizes wide and high
+WINDOW_MAX_SIDE_PX = 480  # a larger window is downscaled to this long side (cost bound)
+MIN_SIDE_PX = 2.0
+
+
+class ProposalGenerator:
+    """MSER + Canny proposals; one instance per thread (cv2.MSER objects are not shared)."""
+
+    def __init__(self, long_side_px: int = 480, window_factor: float = WINDOW_FACTOR):
+        self.long_side_px = int(long_side_px)
+        self.window_factor = float(window_factor)
+        self._mser = cv2.MSER_create(delta=1, min_area=30, max_area=14400)
+
+    # --- one image, one scale -------------------------------------------------------------
+    def _raw(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes (x, y, w, h) in ``gray``'s pixels and the dilated union edge map."""
+        h, w = gray.shape
+        self._mser.setMaxArea(max(int(h * w / 4), 60))
+        _, bboxes = self._mser.detectRegions(gray)
+        boxes = [np.asarray(bboxes, np.float32).reshape(-1, 4)]
+        edges_all = None
+        for lo, hi in CANNY_THRESHOLDS:
+            e = cv2.Canny(gray, lo, hi)
+            edges_all = e if edges_all is None else cv2.bitwise_or(edges_all, e)
+            cs, _ = cv2.findContours(e, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            if cs:
+                boxes.append(np.array([cv2.boundingRect(c) for c in cs], np.float32).reshape(-1, 4))
+        b = np.concatenate(boxes, axis=0)
+        b = b[(b[:, 2] >= MIN_SIDE_PX) & (b[:, 3] >= MIN_SIDE_PX)]
+        b = np.unique(b, axis=0) if len(b) else b
+        edges = cv2.dilate(edges_all, np.ones((3, 3), np.uint8))
+        return b, edges
+
+    @staticmethod
+    def _ring_scores(boxes: np.ndarray, edges: np.ndarray) -> np.ndarray:
+        """Share of edge pixels in a 2-px ring just inside each box's border (integral image)."""
+        if len(boxes) == 0:
+            return np.zeros((0,), np.float32)
+        ii = cv2.integral((edges > 0).astype(np.uint8), sdepth=cv2.CV_32S).astype(np.float64)
+        H, W = edges.shape
+
+        def rect_sum(x0, y0, x1, y1):
+            x0 = np.clip(x0, 0, W).astype(int); x1 = np.clip(x1, 0, W).astype(int)
+            y0 = np.clip(y0, 0, H).astype(int); y1 = np.clip(y1, 0, H).astype(int)
+            return ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0], np.maximum((x1 - x0) * (y1 - y0), 0)
+
+        x0, y0 = np.round(boxes[:, 0]), np.round(boxes[:, 1])
+        x1, y1 = x0 + np.round(boxes[:, 2]), y0 + np.round(boxes[:, 3])
+        so, ao = rect_sum(x0, y0, x1, y1)
+        si, ai = rect_sum(x0 + 2, y0 + 2, x1 - 2, y1 - 2)
+        si = np.where((x1 - x0 > 4) & (y1 - y0 > 4), si, 0.0)
+        ai = np.where((x1 - x0 > 4) & (y1 - y0 > 4), ai, 0)
+        ring = np.maximum(ao - ai, 1)
+        return np.clip((so - si) / ring, 0.0, 1.0).astype(np.float32)
+
+    def _at_scale(self, bgr: np.ndarray, long_side: int) -> tuple[np.ndarray, np.ndarray]:
+        h, w = bgr.shape[:2]
+        s = min(1.0, long_side / max(h, w))
+        gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+        if s < 1.0:
+            gray = cv2.resize(gray, (max(int(round(w * s)), 8), max(int(round(h * s)), 8)), interpolation=cv2.INTER_AREA)
+        sx, sy = gray.shape[1] / w, gray.shape[0] / h
+        b, edges = self._raw(gray)
+        scores = self._ring_scores(b, edges)
+        b = b.copy()
+        b[:, [0, 2]] /= sx
+        b[:, [1, 3]] /= sy
+        return b, scores
+
+    # --- public ---------------------------------------------------------------------------
+    def propose(self, bgr: np.ndarray, prior_box_xywh: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(boxes (N, 4) float32, scores (N,) float32) in pixels of ``bgr``."""
+        boxes, scores = self._at_scale(bgr, self.long_side_px)
+        if prior_box_xywh is None:
+            return boxes, scores
+        prior = np.asarray(prior_box_xywh, np.float32).reshape(4)
+        parts_b, parts_s = [boxes], [scores]
+        if self.window_factor > 0:
+            wb, ws = self._window(bgr, prior)
+            parts_b.append(wb)
+            parts_s.append(ws)
+        boxes = np.concatenate(parts_b)
+        scores = np.concatenate(parts_s)
+        keep = gate(boxes, prior)
+        return boxes[keep], scores[keep]
+
+    def _window(self, bgr: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        H, W = bgr.shape[:2]
+        cx, cy = prior[0] + prior[2] / 2, prior[1] + prior[3] / 2
+        hw, hh = self.window_factor * prior[2] / 2, self.window_factor * prior[3] / 2
+        x0, y0 = int(max(0, np.floor(cx - hw))), int(max(0, np.floor(cy - hh)))
+        x1, y1 = int(min(W, np.ceil(cx + hw))), int(min(H, np.ceil(cy + hh)))
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return np.zeros((0, 4), np.float32), np.zeros((0,), np.float32)
+        b, s = self._at_scale(bgr[y0:y1, x0:x1], WINDOW_MAX_SIDE_PX)
+        b[:, 0] += x0
+        b[:, 1] += y0
+        return b, s
+
+
+def gate(boxes: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """Boolean mask: centre within GATE_CENTRE_FACTOR prior sizes, area within 1/4..4x of the prior's."""
+    pw, ph = max(float(prior[2]), 1.0), max(float(prior[3]), 1.0)
+    pcx, pcy = prior[0] + pw / 2, prior[1] + ph / 2
+    cx, cy = boxes[:, 0] + boxes[:, 2] / 2, boxes[:, 1] + boxes[:, 3] / 2
+    area = boxes[:, 2] * boxes[:, 3]
+    pa = pw * ph
+    return ((np.abs(cx - pcx) <= GATE_CENTRE_FACTOR * pw) & (np.abs(cy - pcy) <= GATE_CENTRE_FACTOR * ph)
+            & (area >= pa / GATE_AREA_RATIO) & (area <= pa * GATE_AREA_RATIO))
+
+
+def iou_xywh(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 4) x (M, 4) -> (N, M) IoU of x, y, w, h boxes."""
+    a = np.asarray(a, np.float64).reshape(-1, 4)
+    b = np.asarray(b, np.float64).reshape(-1, 4)
+    ax1, ay1 = a[:, 0] + a[:, 2], a[:, 1] + a[:, 3]
+    bx1, by1 = b[:, 0] + b[:, 2], b[:, 1] + b[:, 3]
+    iw = np.clip(np.minimum(ax1[:, None], bx1[None]) - np.maximum(a[:, 0][:, None], b[:, 0][None]), 0, None)
+    ih = np.clip(np.minimum(ay1[:, None], by1[None]) - np.maximum(a[:, 1][:, None], b[:, 1][None]), 0, None)
+    inter = iw * ih
+    union = (a[:, 2] * a[:, 3])[:, None] + (b[:, 2] * b[:, 3])[None] - inter
+    return inter / np.maximum(union, 1e-9)

@@ -1,0 +1,169 @@
+"""Embedded default backend, feature sampling, masked re-feed, oracle, build_perception errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from companion.config import load_profile
+from companion.messages import Detections, Frame
+from companion.perception import PerceptionError, build_perception
+from companion.perception.base import FeatureMaps, features_at, masked_copy
+from companion.perception.effnet_lite import (EfficientNetLite0, fold_batchnorm, load_efficientnet_lite0,
+                                              wheel_weights_path)
+from companion.perception.proposals import ProposalGenerator, gate, iou_xywh
+from companion.protocols import Perception
+
+torch.set_num_threads(1)
+
+
+def scene(w=320, h=192, box=(120, 60, 60, 50), seed=0):
+    rng = np.random.default_rng(seed)
+    img = (rng.integers(97, 103, (h, w, 3))).astype(np.uint8)
+    x, y, bw, bh = box
+    img[y:y + bh, x:x + bw] = (20, 30, 60)
+    img[y + 10:y + 20, x + 10:x + bw - 10] = (240, 240, 240)
+    return img
+
+
+@pytest.fixture(scope="module")
+def profile():
+    return load_profile("indoor").with_overrides({"perception.feature_input_width_px": 160,
+                                                  "perception.feature_input_height_px": 96})
+
+
+@pytest.fixture(scope="module")
+def perception(profile):
+    return build_perception(profile)
+
+
+def test_effnet_weights_strict_load_and_counts():
+    sd = torch.load(wheel_weights_path(), map_location="cpu", weights_only=True)
+    assert len(sd) == 296
+    net = load_efficientnet_lite0()
+    assert sum(p.numel() for p in net.parameters()) == 4_652_008  # 4.65 M incl. the classifier
+    x = torch.randn(1, 3, 96, 160)
+    with torch.inference_mode():
+        maps = net.feature_maps(x)
+        assert [tuple(m.shape) for m in maps] == [(1, 24, 24, 40), (1, 40, 12, 20), (1, 112, 6, 10), (1, 320, 3, 5)]
+        ref = net(x)
+        folded = fold_batchnorm(load_efficientnet_lite0())
+        assert torch.allclose(folded(x), ref, atol=1e-3)
+
+
+def test_effnet_wrong_file_is_clear_error(tmp_path):
+    bad = tmp_path / "bad.pth"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(PerceptionError, match="not a readable"):
+        load_efficientnet_lite0(str(bad))
+    small = tmp_path / "small.pth"
+    sd = EfficientNetLite0(num_classes=10).state_dict()
+    torch.save(sd, small)
+    with pytest.raises(PerceptionError, match="does not fit"):
+        load_efficientnet_lite0(str(small))
+
+
+def test_features_at_is_bilinear_and_normalised():
+    # a map whose channel 0 is the x coordinate of the cell centre in input pixels
+    s = 4
+    xs = (torch.arange(10, dtype=torch.float32) + 0.5) * s
+    m = torch.stack([xs.view(1, 10).expand(6, 10), torch.ones(6, 10)])
+    fm = FeatureMaps(maps=[m], scale_xy=(1.0, 1.0), strides=(s,))
+    # unnormalised value check through the ratio of the two channels
+    f = features_at(fm, np.array([[10.0, 8.0], [13.0, 8.0]]))
+    assert np.allclose(np.linalg.norm(f, axis=1), 1.0, atol=1e-6)
+    assert np.allclose(f[:, 0] / f[:, 1], [10.0, 13.0], atol=1e-4)
+    assert features_at(fm, np.zeros((0, 2))).shape == (0, 2)
+
+
+def test_proposals_find_the_object_and_gate():
+    img = scene()
+    gen = ProposalGenerator(long_side_px=320)
+    boxes, scores = gen.propose(img)
+    assert boxes.dtype == np.float32 and boxes.shape[1] == 4 and scores.shape == (len(boxes),)
+    assert np.all((scores >= 0) & (scores <= 1))
+    truth = np.array([[120, 60, 60, 50]], np.float32)
+    assert iou_xywh(truth, boxes).max() >= 0.8
+    gb, _ = gen.propose(img, truth[0] + np.array([4, -3, 2, 2], np.float32))
+    assert len(gb) <= len(boxes) + 50 and iou_xywh(truth, gb).max() >= 0.8
+    assert np.all(gate(gb, truth[0]))
+
+
+def test_embedded_process_contract(perception, profile):
+    assert isinstance(perception, Perception)
+    img = scene()
+    d = perception.process(Frame(t_s=1.5, seq=7, image_bgr=img))
+    assert isinstance(d, Detections) and d.frame_seq == 7 and d.image_size_wh_px == (320, 192)
+    assert d.target_feature is None and len(d) > 0 and len(d) <= profile.perception.max_detections
+    assert d.features.shape == (len(d), 24 + 40 + 112 + 320) and d.features.dtype == np.float32
+    assert np.allclose(np.linalg.norm(d.features, axis=1), 1.0, atol=1e-5)
+    b = d.boxes_xywh_px
+    assert np.all(b[:, 0] >= 0) and np.all(b[:, 0] + b[:, 2] <= 320 + 1e-3) and np.all(b[:, 1] + b[:, 3] <= 192 + 1e-3)
+    assert iou_xywh(np.array([[120, 60, 60, 50]]), b).max() >= 0.8
+    assert d.latency_s > 0
+
+
+def test_masked_refeed_feature_comes_from_the_masked_copy(perception):
+    img = scene()
+    box = np.array([120, 60, 60, 50], np.float32)
+    d = perception.process(Frame(t_s=0.0, seq=0, image_bgr=img), box)
+    assert d.target_feature.shape == (496,) and abs(np.linalg.norm(d.target_feature) - 1) < 1e-5
+    assert np.allclose(d.mask_box_xywh_px, box)
+    # the same feature as running the masked copy alone at the box centre
+    det = perception.detector
+    fm = det.maps_for([masked_copy(img, box, det.mask_fill_bgr)])[0]
+    ref = features_at(fm, np.array([[150.0, 85.0]]))[0]
+    assert float(ref @ d.target_feature) > 0.9999
+    # and it differs from the live frame's feature there (the context is masked out)
+    live = features_at(det.maps_for([img])[0], np.array([[150.0, 85.0]]))[0]
+    assert float(live @ d.target_feature) < 0.9999
+    # the masked copy changes with the outside, the live frame's features do not see the mask
+    other = img.copy()
+    other[:, :100] = 0
+    d2 = perception.process(Frame(t_s=0.0, seq=1, image_bgr=other), box)
+    assert float(d2.target_feature @ d.target_feature) > 0.99  # outside is masked out either way
+
+
+def test_mask_box_outside_frame_gives_no_target_feature(perception):
+    d = perception.process(Frame(t_s=0.0, seq=0, image_bgr=scene()), np.array([1000, 1000, 10, 10.0]))
+    assert d.target_feature is None and d.mask_box_xywh_px is None
+
+
+def test_bad_frame_is_a_perception_error(perception):
+    with pytest.raises(PerceptionError):
+        perception.process(Frame(t_s=0.0, seq=0, image_bgr=np.zeros((10, 10), np.uint8)))
+
+
+def test_oracle():
+    prof = load_profile("indoor").with_overrides({"perception.backend": "oracle", "perception.oracle_noise_px": 1.0})
+    o = build_perception(prof)
+    img = np.zeros((100, 200, 3), np.uint8)
+    d = o.process(Frame(t_s=0.0, seq=0, image_bgr=img, truth_box_xywh_px=(50, 20, 30, 40)))
+    assert len(d) == 1 and d.features is None and abs(d.boxes_xywh_px[0, 0] - 50) < 6
+    assert len(o.process(Frame(t_s=0.0, seq=1, image_bgr=img, truth_box_xywh_px=None))) == 0
+    assert len(o.process(Frame(t_s=0.0, seq=2, image_bgr=img, truth_box_xywh_px=(300, 20, 30, 40)))) == 0
+    a = build_perception(prof).process(Frame(t_s=0.0, seq=0, image_bgr=img, truth_box_xywh_px=(50, 20, 30, 40)))
+    assert np.array_equal(a.boxes_xywh_px, d.boxes_xywh_px)  # seeded
+
+
+def test_missing_weights_is_a_startup_error(tmp_path):
+    for backend in ("fastsam", "onnx"):
+        prof = load_profile("indoor").with_overrides({"perception.backend": backend})
+        with pytest.raises(PerceptionError, match="weights_path"):
+            build_perception(prof)
+        prof = prof.with_overrides({"perception.weights_path": str(tmp_path / "nope.bin")})
+        with pytest.raises(PerceptionError, match="does not exist"):
+            build_perception(prof)
+
+
+def test_relative_weights_path_resolves_against_profile(tmp_path):
+    prof = load_profile("indoor").with_overrides({"perception.weights_path": "w/lite0.pth"})
+    prof = prof.model_copy(update={"source_path": str(tmp_path / "p.toml")})
+    (tmp_path / "w").mkdir()
+    (tmp_path / "w" / "lite0.pth").write_bytes(Path(wheel_weights_path()).read_bytes())
+    from companion.perception import resolve_weights_path
+
+    assert resolve_weights_path(prof) == tmp_path / "w" / "lite0.pth"
