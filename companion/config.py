@@ -103,6 +103,8 @@ class EkfConfig(_Section):
     r_diag: Annotated[list[Pos], Field(min_length=4, max_length=4)] = [0.5, 0.5, 0.5, 0.5]
     initial_velocity_var_px2ps2: Pos = 100.0
     use_gyro: bool = True
+    q_reference_dt_s: Pos = 0.01  # Q is given per step of this length (the paper's 100 Hz IMU rate)
+    max_step_s: Pos = 0.02  # longer predictions are split into sub-steps (flow integration)
 
 
 class TrackerConfig(_Section):
@@ -116,6 +118,17 @@ class TrackerConfig(_Section):
     reacquire_score_min: NonNeg = 2.4  # while coasting, a box must score this much to re-acquire
     coast_timeout_s: Pos = 2.0  # coasting longer than this = lost
     gate_centre_factor: NonNeg = 3.0  # candidate boxes: centre within this many box sizes of the prediction
+    # Beyond the paper: the pixel template layer (companion/tracking/template.py) that refines the
+    # loose proposals.  lambda_template = 0 and template_carry = false switch it off.
+    lambda_template: NonNeg = 0.0  # weight of IOU(template box, b) in the combined score
+    template_backend: Literal["ncc", "csrt", "off"] = "ncc"  # csrt needs opencv-contrib (else ncc)
+    template_blend: Unit = 0.5  # weight of the chosen proposal in the fused box (1 = proposal only)
+    template_fuse_min_iou: Unit = 0.3  # blend only when the proposal and the template agree this much
+    template_min_conf: Unit = 0.5  # template estimates below this confidence are ignored
+    template_carry: bool = False  # while TRACKING, the template's box stands in for a missing proposal
+    template_learn_rate: Unit = 0.1  # ncc: template <- (1 - r) template + r patch
+    template_search_factor: Pos = 3.0  # ncc: search window side, in box sizes
+    template_reinit_iou: Unit = 0.6  # csrt: re-initialise on the fused box below this IOU with its own
     ekf: EkfConfig = EkfConfig()
 
 
