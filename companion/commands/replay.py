@@ -1,0 +1,43 @@
+"""`companion replay DIR [--profile P] [--out OUT] [--render]`: re-run perception + tracking on a recording.
+
+Writes OUT/replay.json (the metrics of `companion eval`: replay vs the live tracker's boxes, and vs
+the simulator's truth when recorded), OUT/boxes.csv and, with --render, OUT/replay.mp4.
+OUT defaults to DIR/replay.  Exit 0 when something was replayed, 2 on a bad recording or profile.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("replay", help="re-run perception and tracking on a flight recording (--record DIR)")
+    p.add_argument("dir", metavar="DIR", help="a recording directory (with manifest.json)")
+    p.add_argument("--profile", default=None, help="replay with this profile (default: the recording's own)")
+    p.add_argument("--out", default=None, help="output folder (default DIR/replay)")
+    p.add_argument("--render", action="store_true", help="also write an annotated video (replay.mp4)")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    from companion.config import ProfileError, load_profile
+    from companion.operator.replay import ReplayError, run_replay
+
+    try:
+        prof = load_profile(args.profile) if args.profile else None
+        m = run_replay(args.dir, prof, args.out, render=args.render)
+    except ProfileError as e:
+        print("\n".join(e.lines()), file=sys.stderr)
+        return 2
+    except ReplayError as e:
+        print(f"companion replay: {e}", file=sys.stderr)
+        return 2
+    summary = {k: m.get(k) for k in ("replayed", "image_events", "torn_lines", "closed", "profile", "perception", "out_dir")}
+    summary["agreement"] = m.get("agreement")
+    for key in ("replay_vs_live", "replay_vs_truth", "live_vs_truth"):
+        if key in m:
+            summary[key] = {k: round(m[key][k], 4) for k in ("success_auc", "precision_20px", "mean_iou")}
+    print(json.dumps(summary, indent=1))
+    return 0 if m.get("replayed") else 2

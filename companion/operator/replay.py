@@ -1,0 +1,285 @@
+"""Replay a flight recording (recorder.py): re-run perception and tracking, score it like `companion eval`.
+
+The recording's events are fed in their recorded order to a fresh perception + tracker built from a
+profile (the recording's own by default, or another one: another detector, other tracker weights):
+
+* ``imu``  -> ``tracker.predict(t, gyro)``;
+* ``det`` with an image -> ``perception.process(frame, mask)`` then ``tracker.update`` (or, on the
+  frame where the live tracker started on a target, ``tracker.select_point`` at the operator's
+  prompt point, or at the centre of the live tracker's first box when no prompt was recorded);
+* a release (recorded prompt, or the live tracker going back to idle) -> ``tracker.release()``.
+
+With the recording's own profile the mask box of the masked re-feed is the one the live run used
+(recorded), so a lossless (png) recording of a deterministic perception reproduces the live boxes.
+
+Per replayed frame the box compared is the tracker's estimate just before the next frame's
+detections arrive, for the live run (its last ``est`` event) and for the replay alike.  Metrics are
+``companion.eval.metrics.sequence_metrics``: replay vs the live tracker's boxes, and, when the
+recording has the simulator's truth boxes, replay vs truth and live vs truth.  A recording cut by
+SIGTERM / a crash (torn last line, no closing manifest) replays up to its last complete event.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.messages import Frame, TrackState
+
+NAN4 = [math.nan] * 4
+
+
+class ReplayError(Exception):
+    pass
+
+
+@dataclass
+class Recording:
+    dir: Path
+    manifest: dict
+    events: list[dict]
+    torn_lines: int = 0
+    segments: list[Path] = field(default_factory=list)
+
+    def profile(self):
+        from companion.config import Profile
+
+        return Profile.model_validate(self.manifest["profile"])
+
+
+def load_recording(directory: str | Path) -> Recording:
+    d = Path(directory)
+    mpath = d / "manifest.json"
+    if not mpath.is_file():
+        raise ReplayError(f"{d}: no manifest.json (not a recording directory)")
+    try:
+        manifest = json.loads(mpath.read_text(encoding="utf-8"))
+    except ValueError as e:
+        raise ReplayError(f"{mpath}: unreadable manifest: {e}") from None
+    if not str(manifest.get("format", "")).startswith("companion-recording/"):
+        raise ReplayError(f"{mpath}: unknown format {manifest.get('format')!r}")
+    segs = sorted(d.glob("events-*.jsonl"))
+    events, torn = [], 0
+    for seg in segs:
+        for line in seg.read_text(encoding="utf-8", errors="replace").splitlines():
+            if not line.strip():
+                continue
+            try:
+                events.append(json.loads(line))
+            except ValueError:
+                torn += 1  # the last line written when the process was killed
+    return Recording(d, manifest, events, torn, segs)
+
+
+def _box(b) -> list[float]:
+    if b is None:
+        return NAN4
+    a = [math.nan if v is None else float(v) for v in b]
+    return a if len(a) == 4 else NAN4
+
+
+def _est_box(state: str, box) -> list[float]:
+    return _box(box) if state in ("tracking", "coasting") else NAN4
+
+
+def _selections(events: list[dict]) -> tuple[dict[int, tuple[float, float]], set[int]]:
+    """Where the live tracker started on a target: {event index of the det to select on: point},
+    and the event indices where it was released (an est back to idle, or a release prompt)."""
+    select_at: dict[int, tuple[float, float]] = {}
+    release_at: set[int] = set()
+    det_index_of_seq: dict[int, int] = {}
+    live = "idle"
+    pending: tuple[float, float] | None = None
+    for i, ev in enumerate(events):
+        k = ev.get("k")
+        if k == "det":
+            det_index_of_seq.setdefault(int(ev["seq"]), i)
+        elif k == "prompt":
+            if ev.get("kind") == "point":
+                pending = (float(ev["x"]), float(ev["y"]))
+            elif ev.get("kind") == "box":
+                b = ev["box"]
+                pending = (b[0] + b[2] / 2, b[1] + b[3] / 2)
+            elif ev.get("kind") == "release":
+                release_at.add(i)
+        elif k == "est":
+            st = ev.get("state", "idle")
+            if live == "idle" and st != "idle":
+                j = det_index_of_seq.get(int(ev.get("seq", -1)))
+                if j is not None:
+                    b = _box(ev.get("box"))
+                    select_at[j] = pending if pending is not None else (b[0] + b[2] / 2, b[1] + b[3] / 2)
+                pending = None
+            elif live != "idle" and st == "idle":
+                release_at.add(i)
+            live = st
+    return select_at, release_at
+
+
+def replay_recording(rec: Recording, profile=None, *, perception=None, tracker=None,
+                     use_recorded_masks: bool | None = None) -> dict[str, Any]:
+    """Re-run perception + tracking; returns {"rows": [...], "replayed": n, ...} (no metrics)."""
+    import cv2
+
+    from companion.frames import PinholeCamera
+    from companion.perception import build_perception
+    from companion.tracking import Tracker
+
+    own = profile is None
+    profile = profile or rec.profile()
+    if use_recorded_masks is None:
+        use_recorded_masks = own
+    perception = perception or build_perception(profile)
+    tracker = tracker or Tracker(profile.tracker, PinholeCamera.from_config(profile.camera))
+    events = rec.events
+    select_at, release_at = _selections(events)
+
+    rows: list[dict] = []
+    live_last: dict | None = None
+    open_row: dict | None = None
+    replay_est = None
+    missing = 0
+    t_perc = 0.0
+
+    def close_row() -> None:
+        if open_row is None:
+            return
+        le = live_last or {"state": "idle", "box": None}
+        open_row["live_state"] = le["state"]
+        open_row["live_box"] = _est_box(le["state"], le.get("box"))
+        st = replay_est.state.value if replay_est is not None else "idle"
+        open_row["replay_state"] = st
+        open_row["replay_box"] = _est_box(st, None if replay_est is None else replay_est.box_xywh_px.tolist())
+        rows.append(open_row)
+
+    for i, ev in enumerate(events):
+        k = ev.get("k")
+        if i in release_at:
+            tracker.release()
+            replay_est = None
+        if k == "imu":
+            g = ev.get("gyro")
+            gyro = None if g is None or any(v is None for v in g) else np.asarray(g, float)
+            replay_est = tracker.predict(float(ev["t"]), gyro)
+        elif k == "est":
+            live_last = ev
+        elif k == "det":
+            if ev.get("file") is None:
+                continue  # subsampled or dropped image: nothing to re-run
+            path = rec.dir / ev["file"]
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if img is None:
+                missing += 1
+                continue
+            close_row()
+            truth = ev.get("truth")
+            frame = Frame(t_s=float(ev.get("ft", ev["t"])), seq=int(ev["seq"]), image_bgr=img,
+                          truth_box_xywh_px=None if truth is None else tuple(_box(truth)))
+            mask = tracker.mask_box()
+            if use_recorded_masks:
+                m = ev.get("mask")
+                mask = None if m is None else np.asarray(_box(m), float)
+            t0 = time.perf_counter()
+            dets = perception.process(frame, mask)
+            t_perc += time.perf_counter() - t0
+            if i in select_at:
+                x, y = select_at[i]
+                replay_est = tracker.select_point(dets, x, y, image_bgr=img)
+            else:
+                replay_est = tracker.update(dets, image_bgr=img)
+            open_row = {"seq": frame.seq, "t": frame.t_s, "truth": _box(truth), "image": ev["file"]}
+    close_row()
+    return {"rows": rows, "replayed": len(rows), "missing_images": missing, "perception_s": t_perc,
+            "det_events": sum(1 for e in events if e.get("k") == "det"),
+            "image_events": sum(1 for e in events if e.get("k") == "det" and e.get("file")),
+            "last_event_t": max((float(e["t"]) for e in events if isinstance(e.get("t"), (int, float))), default=None),
+            "selections": len(select_at), "releases": len(release_at), "torn_lines": rec.torn_lines,
+            "closed": bool(rec.manifest.get("closed")), "profile": profile.name,
+            "perception": getattr(perception, "name", type(perception).__name__)}
+
+
+def score(result: dict[str, Any]) -> dict[str, Any]:
+    """`companion eval`'s metrics of the replay vs the live boxes (and vs truth when recorded)."""
+    from companion.eval.metrics import iou_pairwise, sequence_metrics
+
+    rows = result["rows"]
+    out: dict[str, Any] = {k: v for k, v in result.items() if k != "rows"}
+    if not rows:
+        return out
+    rp = np.array([r["replay_box"] for r in rows], float)
+    lv = np.array([r["live_box"] for r in rows], float)
+    tr = np.array([r["truth"] for r in rows], float)
+    rfail = ~np.all(np.isfinite(rp), axis=1)
+    lfail = ~np.all(np.isfinite(lv), axis=1)
+    out["replay_vs_live"] = sequence_metrics(rp, lv, rfail, track_s=result.get("perception_s", 0.0))
+    both = ~rfail & ~lfail
+    iou = iou_pairwise(np.nan_to_num(rp), np.nan_to_num(lv))
+    out["agreement"] = {
+        "frames": len(rows),
+        "state_agreement": float(np.mean([r["replay_state"] == r["live_state"] for r in rows])),
+        "both_have_box": int(both.sum()),
+        "mean_iou_where_both": float(iou[both].mean()) if both.any() else None,
+        "min_iou_where_both": float(iou[both].min()) if both.any() else None,
+        "max_abs_px_where_both": float(np.abs(rp[both] - lv[both]).max()) if both.any() else None,
+    }
+    if np.any(np.all(np.isfinite(tr), axis=1)):
+        out["replay_vs_truth"] = sequence_metrics(rp, tr, rfail)
+        out["live_vs_truth"] = sequence_metrics(lv, tr, lfail)
+    return out
+
+
+def render_video(rec: Recording, result: dict[str, Any], path: Path, fps: float = 15.0) -> Path:
+    """Annotated replay video: truth green, live tracker blue, replay red (as `companion eval`)."""
+    import cv2
+
+    from companion.operator.liveview import annotate  # noqa: F401  (same drawing conventions)
+
+    rows = result["rows"]
+    if not rows:
+        raise ReplayError("nothing replayed: no video")
+    writer = None
+    try:
+        for r in rows:
+            img = cv2.imread(str(rec.dir / r["image"]), cv2.IMREAD_COLOR)
+            if img is None:
+                continue
+            if writer is None:
+                h, w = img.shape[:2]
+                writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+            for box, col, th in ((r["truth"], (0, 200, 0), 1), (r["live_box"], (255, 128, 0), 2), (r["replay_box"], (0, 0, 255), 2)):
+                if all(math.isfinite(v) for v in box):
+                    x, y, bw, bh = box
+                    cv2.rectangle(img, (int(x), int(y)), (int(x + bw), int(y + bh)), col, th)
+            cv2.putText(img, f"seq {r['seq']} live {r['live_state']} replay {r['replay_state']}", (8, 20),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+            writer.write(img)
+    finally:
+        if writer is not None:
+            writer.release()
+    return path
+
+
+def run_replay(directory: str | Path, profile=None, out: str | Path | None = None, render: bool = False) -> dict[str, Any]:
+    """Load, replay, score, write ``OUT/replay.json`` + ``OUT/boxes.csv`` (+ ``OUT/replay.mp4``)."""
+    rec = load_recording(directory)
+    result = replay_recording(rec, profile)
+    metrics = score(result)
+    out_dir = Path(out) if out else rec.dir / "replay"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / "boxes.csv", "w", encoding="utf-8") as fh:
+        fh.write("seq,t_s,live_state,live_x,live_y,live_w,live_h,replay_state,replay_x,replay_y,replay_w,replay_h,"
+                 "truth_x,truth_y,truth_w,truth_h\n")
+        for r in result["rows"]:
+            vals = [r["seq"], f"{r['t']:.6f}", r["live_state"], *r["live_box"], r["replay_state"], *r["replay_box"], *r["truth"]]
+            fh.write(",".join(str(v) for v in vals) + "\n")
+    if render and result["rows"]:
+        metrics["video"] = str(render_video(rec, result, out_dir / "replay.mp4"))
+    (out_dir / "replay.json").write_text(json.dumps(metrics, indent=1, allow_nan=False, default=str), encoding="utf-8")
+    metrics["out_dir"] = str(out_dir)
+    return metrics

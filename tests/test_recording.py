@@ -1,0 +1,172 @@
+"""Flight recording and replay.
+
+A short flight (tests/flight_driver.py: real oracle perception, real Tracker, real Recorder, in real
+time) is killed with SIGTERM mid-flight; its recording must replay completely up to the kill and
+reproduce the live tracker's boxes.  Plus: rotation, subsampling, drops instead of blocking, a torn
+last line, and bad recordings.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.config import load_profile
+from companion.messages import Frame
+from companion.operator.recorder import Recorder, RecorderError
+from companion.operator.replay import ReplayError, load_recording, replay_recording, run_replay, score
+
+DRIVER = Path(__file__).with_name("flight_driver.py")
+
+
+def fly_and_kill(rec_dir: Path, *extra: str, kill_after_frames: int = 45) -> tuple[dict[int, float], float]:
+    """Run the driver, SIGTERM it once it has processed ``kill_after_frames``.
+    Returns {seq: monotonic time the live run finished it} and the time of the kill."""
+    p = subprocess.Popen([sys.executable, str(DRIVER), str(rec_dir), *extra], stdout=subprocess.PIPE, text=True)
+    done: dict[int, float] = {}
+    kill_t = 0.0
+    deadline = time.monotonic() + 120
+    try:
+        for line in p.stdout:
+            if line.startswith("processed "):
+                _, seq, t = line.split()
+                done[int(seq)] = float(t)
+                if int(seq) >= kill_after_frames:
+                    kill_t = time.monotonic()
+                    p.send_signal(signal.SIGTERM)
+                    break
+            assert time.monotonic() < deadline, "driver too slow"
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    return done, kill_t
+
+
+@pytest.mark.parametrize("graceful", [False, True], ids=["sigterm-default-kill", "sigterm-graceful"])
+def test_sigterm_mid_flight_replays_up_to_the_kill_and_reproduces_the_boxes(tmp_path, graceful):
+    rec_dir = tmp_path / "rec"
+    done, kill_t = fly_and_kill(rec_dir, *(["--graceful"] if graceful else []))
+    last = max(done)
+    assert last >= 45
+    rec = load_recording(rec_dir)
+    assert rec.manifest["closed"] is graceful  # a hard kill never got to close it
+    assert rec.manifest["profile"]["perception"]["backend"] == "oracle"
+    res = replay_recording(rec)
+    seqs = [r["seq"] for r in res["rows"]]
+    # Complete up to the kill: every frame from the first, in order, none missing.  A graceful stop
+    # keeps every frame the live run finished; the default SIGTERM action (instant death) may lose
+    # only what the writer thread had not yet taken: frames finished in the last fraction of a second.
+    assert seqs == list(range(1, len(seqs) + 1))
+    if graceful:
+        assert seqs[-1] >= last
+    else:
+        assert all(s in seqs for s, t in done.items() if t < kill_t - 0.5)
+        print(f"hard kill: {last - seqs[-1]} finished frame(s) lost, {kill_t - done[seqs[-1]]:.3f} s before the kill")
+    assert res["missing_images"] == 0 and res["selections"] == 1
+    # The live tracker's boxes, reproduced: same state every frame, same box to float precision.
+    tracked = [r for r in res["rows"] if r["live_state"] == "tracking"]
+    assert len(tracked) >= 30
+    for r in res["rows"][:-1]:  # the very last row may lack its trailing predicts (cut by the kill)
+        assert r["replay_state"] == r["live_state"], r
+        if r["live_state"] in ("tracking", "coasting"):
+            np.testing.assert_allclose(r["replay_box"], r["live_box"], atol=1e-6)
+    m = score(res)
+    assert m["agreement"]["state_agreement"] >= (len(seqs) - 1) / len(seqs)
+    assert m["agreement"]["mean_iou_where_both"] > 0.999
+    assert m["replay_vs_truth"]["mean_iou"] == pytest.approx(m["live_vs_truth"]["mean_iou"], abs=0.02)
+
+
+def test_replay_cli_writes_metrics_csv_and_video(tmp_path):
+    rec_dir = tmp_path / "rec"
+    r = subprocess.run([sys.executable, str(DRIVER), str(rec_dir), "--frames", "25", "--image-format", "jpg"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "companion", "replay", str(rec_dir), "--out", str(out), "--render"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["replayed"] == 25 and summary["closed"] is True
+    m = json.loads((out / "replay.json").read_text())
+    for key in ("replay_vs_live", "replay_vs_truth", "live_vs_truth"):
+        assert 0.0 <= m[key]["success_auc"] <= 1.0 and len(m[key]["success_curve"]) == 21
+    assert (out / "replay.mp4").stat().st_size > 1000
+    lines = (out / "boxes.csv").read_text().splitlines()
+    assert lines[0].startswith("seq,t_s,live_state") and len(lines) == 26
+    # Replay with another profile (here: another oracle noise) still runs and scores.
+    other = tmp_path / "other.toml"
+    other.write_text(f'extends = "{Path(__file__).resolve().parents[1] / "profiles" / "indoor.toml"}"\n'
+                     '[perception]\nbackend = "oracle"\noracle_noise_px = 4.0\n'
+                     '[camera]\nwidth_px = 320\nheight_px = 240\ncx_px = 160.0\ncy_px = 120.0\n')
+    r = subprocess.run([sys.executable, "-m", "companion", "replay", str(rec_dir), "--profile", str(other),
+                        "--out", str(tmp_path / "out2")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["replayed"] == 25
+
+
+def _prof(**rec):
+    return load_profile("indoor").with_overrides({f"record.{k}": v for k, v in rec.items()})
+
+
+def _frame(seq: int) -> Frame:
+    img = np.full((48, 64, 3), seq % 255, np.uint8)
+    return Frame(t_s=float(seq), seq=seq, image_bgr=img)
+
+
+def test_rotation_subsampling_and_torn_line(tmp_path):
+    from companion.messages import Detections
+
+    rec = Recorder(tmp_path / "r", _prof(rotate_mb=0.01, frame_every=3)).start()
+    for s in range(1, 61):
+        f = _frame(s)
+        rec.on_frame(f)
+        rec.on_detections(f, Detections.empty(f.t_s, s, (64, 48)))
+    rec.close()
+    segs = sorted((tmp_path / "r").glob("events-*.jsonl"))
+    assert len(segs) >= 2  # rotated past 10 kB
+    assert len(list((tmp_path / "r" / "frames").glob("*.jpg"))) == 20  # every 3rd processed frame
+    with open(segs[-1], "a") as fh:
+        fh.write('{"k":"det","t":61.0,"seq":61,"bo')  # what a kill mid-write leaves
+    loaded = load_recording(tmp_path / "r")
+    assert loaded.torn_lines == 1
+    dets = [e for e in loaded.events if e["k"] == "det"]
+    assert [e["seq"] for e in dets] == list(range(1, 61))
+    assert [e["seq"] for e in dets if e["file"]] == list(range(1, 61, 3))
+    assert loaded.manifest["counts"]["det"] == 60 and loaded.manifest["segments"] == len(segs)
+
+
+def test_full_queue_drops_and_counts_never_blocks(tmp_path):
+    rec = Recorder(tmp_path / "r", _prof(max_pending_frames=2), queue_max=5)  # writer not started
+    from companion.messages import Detections
+
+    for s in range(1, 11):
+        f = _frame(s)
+        rec.on_detections(f, Detections.empty(f.t_s, s, (64, 48)))  # returns at once, writer or not
+    assert rec.dropped["det"] == 5
+    assert rec.dropped["image"] == 8  # only 2 images may wait for the writer
+
+
+def test_bad_recordings(tmp_path):
+    with pytest.raises(ReplayError, match="manifest"):
+        load_recording(tmp_path)
+    (tmp_path / "manifest.json").write_text("{broken")
+    with pytest.raises(ReplayError, match="unreadable"):
+        load_recording(tmp_path)
+    (tmp_path / "manifest.json").write_text('{"format": "something-else"}')
+    with pytest.raises(ReplayError, match="format"):
+        run_replay(tmp_path)
+    rec = Recorder(tmp_path / "x", _prof()).start()
+    rec.close()
+    with pytest.raises(RecorderError, match="already holds"):
+        Recorder(tmp_path / "x", _prof()).start()
+    r = subprocess.run([sys.executable, "-m", "companion", "replay", str(tmp_path / "nope")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "manifest" in r.stderr and "Traceback" not in r.stderr
