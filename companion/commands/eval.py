@@ -1,0 +1,229 @@
+"""`companion eval --dataset DIR [--trackers companion,csrt,...] [--ablation] [--detector-cap] [--out DIR]`.
+
+Runs the trackers over every annotated sequence in DIR (OTB or UAV123 layout) on the same decoded
+frames and writes ``metrics.json``, ``summary.md``, ``success.png`` and ``precision.png`` (and
+``render/<seq>.mp4`` with ``--render``).  Protocol: ``shared/data/sot/README.md`` (see
+companion/eval/runner.py).  Real sequences carry no gyro: the companion EKF predicts without it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ALL_TRACKERS = "companion,csrt,kcf,mil,medianflow,nanotrack"
+TEMPLATE_OFF = {"tracker.lambda_template": 0.0, "tracker.template_carry": False}
+PAPER_WEIGHTS = ((3, 0, 0), (3, 3, 0), (3, 0, 4), (3, 3, 4))
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="benchmark the tracker and OpenCV peers on annotated video")
+    p.add_argument("--dataset", required=True, metavar="DIR", help="OTB (seq/img + groundtruth_rect.txt) or UAV123 layout")
+    p.add_argument("--trackers", default=ALL_TRACKERS, help=f"comma-separated (default {ALL_TRACKERS})")
+    p.add_argument("--ablation", action="store_true",
+                   help="also rerun companion with (λ_IOU, λ_EKF, λ_MAP) = (3,0,0) (3,3,0) (3,0,4) (3,3,4), "
+                        "the template layer off, and the detector cap")
+    p.add_argument("--detector-cap", action="store_true", help="also run companion with the annotated box among the proposals")
+    p.add_argument("--nanotrack-dir", metavar="DIR", help="folder with NanoTrack's backbone and head ONNX files")
+    p.add_argument("--profile", default="indoor", help="profile name or file (tracker + perception settings)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="profile override, e.g. tracker.lambda_template=2 (JSON value); repeatable")
+    p.add_argument("--sequences", help="comma-separated subset of sequence names")
+    p.add_argument("--out", default="eval_out", metavar="DIR")
+    p.add_argument("--render", action="store_true", help="write an annotated video per sequence")
+    p.add_argument("--max-frames", type=int, default=0, metavar="N", help="use only the first N frames of each sequence")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+class _Bar:
+    """tqdm when installed, else a one-line counter on stderr."""
+
+    def __init__(self, total: int, disable: bool):
+        self._tq = None
+        self.n, self.total, self.disable = 0, total, disable
+        if not disable:
+            try:
+                from tqdm import tqdm
+
+                self._tq = tqdm(total=total, unit="frame", file=sys.stderr, dynamic_ncols=True)
+            except ImportError:
+                pass
+        self._t = 0.0
+
+    def set_description(self, s: str) -> None:
+        self.desc = s
+        if self._tq is not None:
+            self._tq.set_description(s)
+
+    def update(self, k: int) -> None:
+        self.n += k
+        if self._tq is not None:
+            self._tq.update(k)
+        elif not self.disable and (time.monotonic() - self._t > 0.5 or self.n == self.total):
+            self._t = time.monotonic()
+            print(f"\r{getattr(self, 'desc', '')} {self.n}/{self.total} frames", end="", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self._tq is not None:
+            self._tq.close()
+        elif not self.disable:
+            print(file=sys.stderr)
+
+
+def _parse_set(items: list[str]) -> dict:
+    out = {}
+    for it in items:
+        k, sep, v = it.partition("=")
+        if not sep:
+            raise ValueError(f"--set {it!r}: expected KEY=VALUE")
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
+def build_specs(trackers: list[str], ablation: bool, cap: bool):
+    from companion.eval.runner import TrackerSpec
+
+    specs = []
+    for t in trackers:
+        specs.append(TrackerSpec(t, "companion" if t == "companion" else t))
+    if ablation:
+        for li, le, lm in PAPER_WEIGHTS:
+            o = {"tracker.lambda_iou": float(li), "tracker.lambda_ekf": float(le), "tracker.lambda_map": float(lm), **TEMPLATE_OFF}
+            specs.append(TrackerSpec(f"companion({li},{le},{lm})", "companion", o))
+        specs.append(TrackerSpec("companion-template", "companion", dict(TEMPLATE_OFF)))
+    if ablation or cap:
+        specs.append(TrackerSpec("companion+cap", "companion", {}, inject_truth=True))
+    return specs
+
+
+def _fmt(v):
+    return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+
+def write_summary(path: Path, summary: dict, notes: list[str]) -> None:
+    mean = summary["mean"]
+    seqs = summary["sequences"]
+    cols = ("success_auc", "precision_20px", "mean_iou", "overlap", "tracked", "fps")
+    lines = ["# companion eval", "", *[f"- {n}" for n in notes], "", "## Mean over sequences", "",
+             "| tracker | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for t, m in sorted(mean.items(), key=lambda kv: -kv[1]["success_auc"]):
+        lines.append(f"| {t} | " + " | ".join(_fmt(m[c]) for c in cols) + " |")
+    trackers = list(mean)
+    lines += ["", "## Success AUC / P@20 per sequence", "", "| sequence | " + " | ".join(trackers) + " |",
+              "|---" * (len(trackers) + 1) + "|"]
+    for s, per in seqs.items():
+        cells = [f"{per[t]['success_auc']:.3f} / {per[t]['precision_20px']:.3f}" if t in per else "-" for t in trackers]
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    abl = [t for t in trackers if t.startswith("companion(")]
+    if abl:
+        lines += ["", "## Ablation (Table II style: Tracked % / success AUC, mean over sequences)", "",
+                  "| (λ_IOU, λ_EKF, λ_MAP) | template | Tracked % | Overlap % | AUC | P@20 |", "|---|---|---|---|---|---|"]
+        for t in abl + [x for x in ("companion-template", "companion", "companion+cap") if x in mean]:
+            m = mean[t]
+            tmpl = "off" if t != "companion" and t != "companion+cap" else "profile"
+            lines.append(f"| {t} | {tmpl} | {100 * m['tracked']:.0f} | {100 * m['overlap']:.0f} | "
+                         f"{m['success_auc']:.3f} | {m['precision_20px']:.3f} |")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from companion.config import ProfileError, load_profile
+    from companion.eval.datasets import find_sequences
+    from companion.eval.peers import OpenCvPeer, PeerUnavailable
+    from companion.eval.plots import precision_plot, success_plot
+    from companion.eval.runner import CompanionAdapter, run_tracker_on_sequence, summarise
+
+    try:
+        base = load_profile(args.profile)
+        overrides = _parse_set(args.set)
+        if overrides:
+            base = base.with_overrides(overrides)
+    except (ProfileError, ValueError) as e:
+        print(f"companion eval: {e}", file=sys.stderr)
+        return 2
+    try:
+        seqs = find_sequences(args.dataset, args.sequences.split(",") if args.sequences else None)
+    except FileNotFoundError as e:
+        print(f"companion eval: {e}", file=sys.stderr)
+        return 2
+    if not seqs:
+        print(f"companion eval: no annotated sequences under {args.dataset}", file=sys.stderr)
+        return 2
+    seqs = [s.truncated(args.max_frames) for s in seqs]
+    names = [t.strip() for t in args.trackers.split(",") if t.strip()]
+    notes = [f"dataset {args.dataset}: {len(seqs)} sequences, {sum(len(s) for s in seqs)} frames",
+             f"profile {base.name} (perception backend {base.perception.backend})",
+             "real sequences carry no gyro: the companion EKF predicts without rate input",
+             "companion starts from a click at the first annotated box's centre (its first box comes from the detector); "
+             "peers from the first annotated box"]
+    if "nanotrack" in names and not args.nanotrack_dir:
+        names.remove("nanotrack")
+        notes.append("nanotrack skipped: no --nanotrack-dir")
+    specs = build_specs(names, args.ablation, args.detector_cap)
+    peers = {}
+    for sp in specs:
+        if sp.kind != "companion":
+            try:
+                peers[sp.label] = OpenCvPeer(sp.kind, args.nanotrack_dir)
+            except PeerUnavailable as e:
+                print(f"companion eval: {e}", file=sys.stderr)
+                return 2
+    perception = None
+    if any(sp.kind == "companion" for sp in specs):
+        from companion.perception import PerceptionError, build_perception
+
+        try:
+            perception = build_perception(base)
+        except PerceptionError as e:
+            print(f"companion eval: perception: {e}", file=sys.stderr)
+            return 2
+    for n in notes:
+        print(n, file=sys.stderr)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bar = _Bar(sum(len(s) for s in seqs) * len(specs), args.no_progress)
+    results: dict[str, dict] = {}
+    try:
+        for seq in seqs:
+            t0 = time.perf_counter()
+            images = [seq.image(i) for i in range(len(seq))]
+            decode_s = time.perf_counter() - t0
+            per = results.setdefault(seq.name, {})
+            for sp in specs:
+                bar.set_description(f"{seq.name}:{sp.label}")
+                if sp.kind == "companion":
+                    prof = base.with_overrides(sp.overrides) if sp.overrides else base
+                    adapter = CompanionAdapter(prof, perception, inject_truth=sp.inject_truth)
+                    try:
+                        per[sp.label] = run_tracker_on_sequence(adapter, seq, images, decode_s, bar)
+                    finally:
+                        adapter.close()
+                else:
+                    per[sp.label] = run_tracker_on_sequence(peers[sp.label], seq, images, decode_s, bar)
+            del images
+    finally:
+        bar.close()
+    summary = summarise(results)
+    summary["notes"] = notes
+    summary["command"] = " ".join(sys.argv)
+    (out / "metrics.json").write_text(json.dumps(summary, indent=1))
+    write_summary(out / "summary.md", summary, notes)
+    success_plot(summary["mean"], out / "success.png")
+    precision_plot(summary["mean"], out / "precision.png")
+    if args.render:
+        from companion.eval.render import render_sequence
+
+        (out / "render").mkdir(exist_ok=True)
+        for seq in seqs:
+            render_sequence(seq, results[seq.name], out / "render" / f"{seq.name}.mp4", fps=seq.fps)
+    print((out / "summary.md").read_text())
+    return 0

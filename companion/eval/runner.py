@@ -1,0 +1,147 @@
+"""One evaluation run: every tracker on every sequence, on the same decoded frames.
+
+Protocol (``shared/data/sot/README.md``): each tracker starts from the first annotated box
+(0-based pixels); ``companion`` starts from a click at that box's centre (``select_point`` on the
+first frame's detections, so its first box comes from the detector).  A failure (peer: update()
+says so; companion: LOST / IDLE) is the empty box (x, y, 0, 0) at the last reported corner.
+Real sequences have no gyro: the companion EKF predicts without rate input.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.eval.datasets import Sequence
+from companion.eval.metrics import mean_metrics, sequence_metrics
+from companion.messages import Frame, TrackState
+
+
+@dataclass
+class TrackerSpec:
+    """A named tracker configuration of the run: a peer name, or companion with overrides."""
+
+    label: str
+    kind: str  # "companion" or a peer name
+    overrides: dict = field(default_factory=dict)  # dotted profile overrides (companion)
+    inject_truth: bool = False  # detector cap: the annotated box is added to the proposals
+
+
+class _TruthInjector:
+    """Wraps a Detector: the annotated box of the current frame joins image 0's proposals."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.name = inner.name + "+truth"
+        self.mask_fill_bgr = inner.mask_fill_bgr
+        self.truth = None
+
+    def detect(self, images, prior_box_xywh_px=None, need_boxes=None):
+        raws = self.inner.detect(images, prior_box_xywh_px=prior_box_xywh_px, need_boxes=need_boxes)
+        if self.truth is not None and np.all(np.isfinite(self.truth)):
+            r = raws[0]
+            r.boxes_xywh_px = np.concatenate([np.asarray(r.boxes_xywh_px, np.float32).reshape(-1, 4),
+                                              np.asarray(self.truth, np.float32)[None]], axis=0)
+            r.scores = np.concatenate([np.asarray(r.scores, np.float32).reshape(-1), np.ones(1, np.float32)])
+            if r.masks is not None:
+                r.masks = None
+        return raws
+
+
+class CompanionAdapter:
+    """The product pipeline (perception + Tracker) behind the peers' init / track interface."""
+
+    def __init__(self, profile, perception, inject_truth: bool = False):
+        from companion.tracking import Tracker
+        from companion.tracking.template import build_template_layer
+
+        self.profile = profile
+        self.perception = perception
+        self.injector = None
+        if inject_truth:
+            det = getattr(perception, "detector", None)
+            if det is None:
+                raise RuntimeError("detector cap needs a perception with a .detector")
+            self.injector = _TruthInjector(det)
+            perception.detector = self.injector
+        self.tracker = Tracker(profile.tracker, None, refiner=build_template_layer(profile.tracker))
+        self.seq = 0
+        self.states: list[str] = []
+
+    def _process(self, image, t_s, truth, mask):
+        if self.injector is not None:
+            self.injector.truth = truth
+        frame = Frame(t_s=t_s, seq=self.seq, image_bgr=image)
+        self.seq += 1
+        return self.perception.process(frame, mask)
+
+    def init(self, image, box_xywh, t_s=0.0, truth=None):
+        self.tracker.release()
+        self.seq = 0
+        det = self._process(image, t_s, truth if truth is not None else box_xywh, None)
+        c = np.asarray(box_xywh, float)
+        est = self.tracker.select_point(det, c[0] + c[2] / 2, c[1] + c[3] / 2, image_bgr=image)
+        self.states.append(est.state.value)
+        if est.state == TrackState.IDLE:
+            return None
+        return est.measured_box_xywh_px
+
+    def track(self, image, t_s=0.0, truth=None):
+        det = self._process(image, t_s, truth, self.tracker.mask_box())
+        est = self.tracker.update(det, image_bgr=image)
+        self.states.append(est.state.value)
+        if est.state == TrackState.TRACKING and est.measured_box_xywh_px is not None:
+            return est.measured_box_xywh_px
+        if est.state == TrackState.COASTING:
+            return est.box_xywh_px
+        return None
+
+    def close(self):
+        if self.injector is not None:
+            self.perception.detector = self.injector.inner
+
+
+def run_tracker_on_sequence(adapter, seq: Sequence, images: list[np.ndarray], decode_s: float, progress=None) -> dict:
+    n = len(images)
+    preds = np.zeros((n, 4))
+    failed = np.zeros(n, bool)
+    t_track = 0.0
+    last = seq.gt_xywh[0].copy()
+    for i in range(n):
+        t_s = i / seq.fps
+        t0 = time.perf_counter()
+        if i == 0:
+            if isinstance(adapter, CompanionAdapter):
+                b = adapter.init(images[0], seq.gt_xywh[0], t_s, seq.gt_xywh[0])
+            else:
+                b = adapter.init(images[0], seq.gt_xywh[0])
+        else:
+            b = adapter.track(images[i], t_s, seq.gt_xywh[i]) if isinstance(adapter, CompanionAdapter) else adapter.track(images[i])
+        t_track += time.perf_counter() - t0
+        if b is None or not np.all(np.isfinite(b)):
+            preds[i] = [last[0], last[1], 0.0, 0.0]
+            failed[i] = True
+        else:
+            preds[i] = b
+            last = np.asarray(b, float)
+        if progress is not None:
+            progress.update(1)
+    m = sequence_metrics(preds, seq.gt_xywh, failed, track_s=t_track, decode_s=decode_s)
+    m["boxes"] = preds.tolist()
+    m["failed"] = failed.astype(int).tolist()
+    if isinstance(adapter, CompanionAdapter):
+        m["states"] = {s: adapter.states.count(s) for s in set(adapter.states)}
+    return m
+
+
+def summarise(results: dict[str, dict[str, dict]]) -> dict:
+    """{seq: {tracker: metrics}} -> the metrics.json structure (boxes dropped from the mean)."""
+    trackers: list[str] = []
+    for per in results.values():
+        for t in per:
+            if t not in trackers:
+                trackers.append(t)
+    mean = {t: mean_metrics([per[t] for per in results.values() if t in per]) for t in trackers}
+    return {"sequences": results, "mean": mean}

@@ -1,0 +1,153 @@
+"""Beyond the paper: the pixel template layer that refines loose proposals.
+
+The weight-free proposals are loose (system.md): even a perfect selector reaches a mean IoU of
+about 0.67.  This layer keeps an online-learned model of the target's pixels and (a) adds
+``lambda_template * conf * IOU(b_template, b_i)`` to every box's score, (b) refines the chosen box
+by blending it with the template's estimate, and (c) carries the target through frames where no
+proposal is acceptable (while TRACKING only; re-acquisition stays with appearance).
+
+Backends (``tracker.template_backend``):
+* ``ncc``: multi-scale normalised cross-correlation (``cv2.matchTemplate``) of a slowly updated
+  template in a window around the last box (main OpenCV only);
+* ``csrt``: OpenCV's discriminative correlation filter with channel and spatial reliability
+  (opencv-contrib), re-initialised on the fused box when it drifts from it.
+``build_template_layer`` returns None when the layer is off (``lambda_template == 0`` and
+``template_carry`` off) or the backend is unavailable.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from companion.tracking.scoring import iou_one_to_many
+
+
+def _iou(a, b) -> float:
+    if a is None or b is None:
+        return 0.0
+    return float(iou_one_to_many(a, np.asarray(b, float)[None])[0])
+
+
+def _blend(a: np.ndarray, b: np.ndarray, w_a: float) -> np.ndarray:
+    """Blend two boxes in centre / size form (w_a = weight of a)."""
+    ca, cb = a[:2] + a[2:] / 2, b[:2] + b[2:] / 2
+    c = w_a * ca + (1 - w_a) * cb
+    s = w_a * a[2:] + (1 - w_a) * b[2:]
+    return np.array([c[0] - s[0] / 2, c[1] - s[1] / 2, s[0], s[1]])
+
+
+class _Layer:
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.ready = False
+
+    def fuse(self, chosen, tmpl_box, conf: float, tracking: bool):
+        cfg = self.cfg
+        ok_t = tmpl_box is not None and conf >= cfg.template_min_conf
+        if chosen is not None:
+            if ok_t and _iou(chosen, tmpl_box) >= cfg.template_fuse_min_iou:
+                return _blend(np.asarray(chosen, float), np.asarray(tmpl_box, float), cfg.template_blend)
+            return np.asarray(chosen, float)
+        if ok_t and tracking and cfg.template_carry:
+            return np.asarray(tmpl_box, float)
+        return None
+
+
+class NccTemplate(_Layer):
+    SIDE = 32  # canonical template long side (px)
+    SCALES = (0.92, 1.0, 1.08)
+
+    def start(self, image, box):
+        self._tmpl = None
+        self._learn(image, np.asarray(box, float), 1.0)
+        self.ready = self._tmpl is not None
+
+    def _patch(self, gray, box, size_wh):
+        x, y, w, h = box
+        sx, sy = size_wh[0] / max(w, 1.0), size_wh[1] / max(h, 1.0)
+        M = np.array([[sx, 0, -x * sx], [0, sy, -y * sy]], np.float32)
+        return cv2.warpAffine(gray, M, size_wh, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+
+    def _learn(self, image, box, rate):
+        if not np.all(np.isfinite(box)) or box[2] < 1 or box[3] < 1:
+            return
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        if self._tmpl is None:
+            k = self.SIDE / max(box[2], box[3])
+            self._size = (max(4, int(round(box[2] * k))), max(4, int(round(box[3] * k))))
+        p = self._patch(gray, box, self._size)
+        self._tmpl = p if self._tmpl is None else (1 - rate) * self._tmpl + rate * p
+
+    def locate(self, image, prior_box):
+        b = np.asarray(prior_box, float)
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        best = (-2.0, None)
+        tw, th = self._size
+        for s in self.SCALES:
+            w, h = b[2] * s, b[3] * s
+            k = tw / max(w, 1.0)  # image -> template scale
+            cx, cy = b[0] + b[2] / 2, b[1] + b[3] / 2
+            R = self.cfg.template_search_factor
+            win = np.array([cx - R * w / 2, cy - R * h / 2, R * w, R * h])
+            size = (max(tw + 1, int(round(win[2] * k))), max(th + 1, int(round(win[3] * k))))
+            search = self._patch(gray, win, size)
+            r = cv2.matchTemplate(search, self._tmpl, cv2.TM_CCOEFF_NORMED)
+            _, mv, _, ml = cv2.minMaxLoc(r)
+            if mv > best[0]:
+                kx, ky = win[2] / size[0], win[3] / size[1]
+                best = (mv, np.array([win[0] + ml[0] * kx, win[1] + ml[1] * ky, w, h]))
+        return best[1], float(max(best[0], 0.0))
+
+    def learn(self, image, box):
+        self._learn(image, np.asarray(box, float), self.cfg.template_learn_rate)
+
+
+class CsrtTemplate(_Layer):
+    def __init__(self, cfg, factory):
+        super().__init__(cfg)
+        self._factory = factory
+        self._t = None
+        self._last = None
+
+    def _init(self, image, box):
+        b = np.asarray(box, float)
+        H, W = image.shape[:2]
+        x0, y0 = max(0, int(round(b[0]))), max(0, int(round(b[1])))
+        x1, y1 = min(W, int(round(b[0] + b[2]))), min(H, int(round(b[1] + b[3])))
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return
+        self._t = self._factory()
+        self._t.init(image, (x0, y0, x1 - x0, y1 - y0))
+        self._last = np.array([x0, y0, x1 - x0, y1 - y0], float)
+        self.ready = True
+
+    def start(self, image, box):
+        self.ready = False
+        self._init(image, box)
+
+    def locate(self, image, prior_box):
+        ok, b = self._t.update(image)
+        if not ok:
+            return None, 0.0
+        self._last = np.asarray(b, float)
+        return self._last.copy(), 1.0
+
+    def learn(self, image, box):
+        if _iou(self._last, box) < self.cfg.template_reinit_iou:
+            self._init(image, box)
+
+
+def build_template_layer(cfg):
+    if getattr(cfg, "lambda_template", 0.0) <= 0 and not getattr(cfg, "template_carry", False):
+        return None
+    backend = getattr(cfg, "template_backend", "ncc")
+    if backend == "off":
+        return None
+    if backend == "csrt":
+        f = getattr(cv2, "TrackerCSRT_create", None) or getattr(getattr(cv2, "legacy", None), "TrackerCSRT_create", None)
+        if f is None:
+            backend = "ncc"  # main OpenCV has no CSRT: fall back rather than fail in flight
+        else:
+            return CsrtTemplate(cfg, f)
+    return NccTemplate(cfg)
