@@ -49,7 +49,7 @@ def test_rate_limit_and_yaw_deweighting():
 
 
 def test_hover_at_hover_thrust_holds_altitude():
-    v = make(None, hover_thrust_01=0.5, position_ned_m=(0, 0, -1.7))
+    v = make({"hover_thrust_01": 0.5, "position_ned_m": [0, 0, -1.7], "physics_dt_s": DT, "profile": None})
     level = np.array([1.0, 0, 0, 0])
     zs = [v.step(DT, level, 0.5).position_ned_m[2] for _ in range(int(5.0 / DT))]
     assert max(abs(z + 1.7) for z in zs) < 0.2

@@ -231,17 +231,20 @@ class RotorpyVehicle:
         return self.state()
 
 
-def make(profile=None, **kwargs) -> RotorpyVehicle:
-    """Factory for ``--vehicle companion.sim.rotorpy_vehicle:make``: the profile's mass, hover thrust
-    and sensor noise; keyword arguments override (position_ned_m, yaw_rad, seed, ...)."""
+_OPTION_KEYS = {"mass_kg", "hover_thrust_01", "position_ned_m", "yaw_rad", "rate_tau_s", "gyro_noise_radps",
+                "accel_noise_mps2", "attitude_noise_rad", "crash_speed_mps", "crash_tilt_deg", "seed", "integrator"}
+
+
+def make(options: dict | None = None, **kwargs) -> RotorpyVehicle:
+    """Factory for the mock's ``--vehicle companion.sim.rotorpy_vehicle:make``: ``options`` is the
+    mock's dict (mass_kg, hover_thrust_01, position_ned_m, yaw_rad, physics_dt_s, profile, ...);
+    keys it does not know are ignored, keyword arguments override.  Sensor noise stays off here:
+    the mock adds the profile's noise to what it sends (``measured()`` is for direct use)."""
+    opts = dict(options or {})
+    opts.update(kwargs)
+    profile = opts.get("profile")
     cfg: dict = {}
     if profile is not None:
-        cfg.update(
-            mass_kg=profile.controller.mass_kg,
-            hover_thrust_01=profile.controller.hover_thrust_01,
-            gyro_noise_radps=profile.sim.gyro_noise_radps,
-            accel_noise_mps2=profile.sim.accel_noise_mps2,
-            attitude_noise_rad=profile.sim.attitude_noise_rad,
-        )
-    cfg.update(kwargs)
+        cfg.update(mass_kg=profile.controller.mass_kg, hover_thrust_01=profile.controller.hover_thrust_01)
+    cfg.update({k: v for k, v in opts.items() if k in _OPTION_KEYS})
     return RotorpyVehicle(**cfg)
