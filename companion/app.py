@@ -1,0 +1,580 @@
+"""The asyncio supervisor: connect, stream setpoints at the controller rate, and always end safe.
+
+Each tick (``controller.rate_hz``, absolute deadlines on ``time.monotonic()``, no drift): newest
+IMU sample -> ``tracker.predict(t, gyro)`` -> ``command_source.step(estimate, imu, t)`` ->
+``limits.sanitize`` -> ``AutopilotLink.send_attitude``.  Perception runs in a worker thread
+(newest frame -> ``perception.process`` -> ``tracker.update``), the tracker behind a lock.  With no
+camera / perception / tracker a prompt just selects "a target" and the command source (HoverHold)
+flies: the simplest honest pipeline.
+
+Safety (what the app promises; states in :mod:`companion.app_state`):
+* OFFBOARD is requested only after ``safety.pre_offboard_stream_s`` of streamed setpoints
+  ("pilot": never requested, the app waits for the pilot to switch).  A refusal is reported
+  (state reason, ``offboard_refused``) and the app stops streaming; it never retries by itself.
+* Every command is sanitised (finite, unit q, tilt and thrust limits) and must be younger than
+  ``safety.command_max_age_s``.  A watchdog THREAD checks the freshness of what was last sent:
+  when the loop stalls (a blocking command source, anything) it disables sending and asks PX4
+  for HOLD, so MAVSDK's 20 Hz re-send of the last setpoint never keeps flying it.
+* Heartbeat loss, stale or non-finite telemetry, a command source that raises: stop commanding,
+  hand back (offboard stop -> HOLD).  The pilot leaving OFFBOARD: yield, never switch back.
+* SIGTERM / SIGINT: hand back if engaged, destroy MAVSDK, ``run()`` returns 0 (well under 2 s).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import signal
+import threading
+import time
+
+import numpy as np
+
+from companion.app_state import COMMANDING, ENGAGED, AppSnapshot, Counters, FlightState, effective_track_state
+from companion.config import Profile
+from companion.control.hover import HoverHold
+from companion.control.limits import sanitize
+from companion.io.autopilot import AutopilotLink, LinkError
+from companion.io.prompt import BoxPrompt, PointPrompt, PromptInbox, Release
+from companion.messages import TrackState
+
+log = logging.getLogger("companion.app")
+S = FlightState
+
+
+class App:
+    def __init__(self, profile: Profile, *, command_source, camera=None, perception=None, tracker=None,
+                 inbox: PromptInbox | None = None, observers=(), connect_url: str | None = None,
+                 link: AutopilotLink | None = None, handle_signals: bool = True):
+        self.profile = profile
+        self.command_source = command_source
+        self.camera, self.perception, self.tracker = camera, perception, tracker
+        self.inbox = inbox or PromptInbox((profile.camera.width_px, profile.camera.height_px))
+        self.observers = list(observers)
+        self.link = link or AutopilotLink(profile.link, connect_url)
+        self.handle_signals = handle_signals
+        self.counters = Counters()
+        self.state = S.CONNECTING
+        self.last_reason = "start"
+        self._pre_stream = HoverHold(profile.controller, source="pre-offboard hover")
+        self._level_out = HoverHold(profile.controller, source="level-out")
+        self._tracker_lock = threading.Lock()
+        self._stop_reason: str | None = None
+        self._stop_event: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._threads_stop = threading.Event()
+        self._selected = False
+        self._pending_point: tuple[float, float] | None = None
+        self._engaged = False  # OFFBOARD granted and not yet handed back (read by the watchdog thread)
+        self._seen_offboard = False
+        self._engaged_t = 0.0
+        self._stream_t0 = 0.0
+        self._lost_t = 0.0
+        self._start_task: asyncio.Task | None = None
+        self._arm_task: asyncio.Task | None = None
+        self._handback_task: asyncio.Task | None = None
+        self._watchdog_reason: str | None = None
+        self._frame = self._dets = self._estimate = self._last_cmd = None
+        self._last_frame_t = -math.inf
+        self._last_imu_t = None
+        self._link_was_ok = True
+
+    # ------------------------------------------------------------------ public API
+    def add_observer(self, observer) -> None:
+        self.observers.append(observer)
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Thread-safe: the loop hands back (if engaged) and ``run()`` returns."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+        loop, ev = self._loop, self._stop_event
+        if loop is not None and ev is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(ev.set)
+
+    def snapshot(self) -> AppSnapshot:
+        link = self.link
+        now = time.monotonic()
+        c = self.counters
+        c.setpoints_sent = link.sent
+        if self.camera is not None:
+            c.frames_dropped = int(getattr(self.camera, "dropped", 0))
+        return AppSnapshot(
+            t_s=now, flight_state=self.state.value,
+            track_state=effective_track_state(self._estimate, self._selected).value,
+            offboard_active=self._engaged, armed=link.armed,
+            link_ok=link.connected and link.telemetry_problem(now) is None, flight_mode=link.flight_mode,
+            frame=self._frame, detections=self._dets, estimate=self._estimate, command=self._last_cmd,
+            counters=c.as_dict(), last_reason=self.last_reason)
+
+    # ------------------------------------------------------------------ plumbing
+    def _notify(self, name: str, *args) -> None:
+        for obs in self.observers:
+            fn = getattr(obs, name, None)
+            if fn is None:
+                continue
+            try:
+                fn(*args)
+            except Exception as e:  # an observer must never take the flight down
+                log.warning("observer %s.%s failed: %s", type(obs).__name__, name, e)
+
+    def _transition(self, new: FlightState, reason: str) -> None:
+        old = self.state
+        if old == new:
+            return
+        self.state, self.last_reason = new, reason
+        lvl = logging.WARNING if new in (S.HANDING_BACK, S.LOST) else logging.INFO
+        log.log(lvl, "%s -> %s: %s", old.value, new.value, reason)
+        self._notify("on_state", old.value, new.value, reason, time.monotonic())
+
+    # ------------------------------------------------------------------ run
+    async def run(self) -> int:
+        self._loop = asyncio.get_running_loop()
+        self._stop_event = asyncio.Event()
+        if self._stop_reason is not None:
+            self._stop_event.set()
+        installed = []
+        if self.handle_signals:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                try:
+                    self._loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
+                    installed.append(sig)
+                except (NotImplementedError, RuntimeError, ValueError):
+                    pass
+        code = 0
+        try:
+            self._transition(S.CONNECTING, f"connecting to {self.link.url}")
+            connect = asyncio.ensure_future(self.link.connect())
+            stop_wait = asyncio.ensure_future(self._stop_event.wait())
+            await asyncio.wait({connect, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+            stop_wait.cancel()
+            if not connect.done():
+                connect.cancel()
+                self._transition(S.DONE, f"stopped while connecting ({self._stop_reason})")
+                return 0
+            try:
+                connect.result()
+            except LinkError as e:
+                log.error("%s", e)
+                self._transition(S.DONE, f"link error: {e}")
+                return 2
+            self._start_threads()
+            self._transition(S.WAITING_FOR_TARGET, "autopilot connected")
+            await self._control_loop()
+        finally:
+            await self._shutdown()
+            for sig in installed:
+                self._loop.remove_signal_handler(sig)
+        return code
+
+    def _start_threads(self) -> None:
+        self._threads = [threading.Thread(target=self._watchdog, name="companion-watchdog", daemon=True)]
+        if self.camera is not None:
+            self.camera.start()
+            self._threads.append(threading.Thread(target=self._perception_worker, name="companion-perception",
+                                                  daemon=True))
+        for t in self._threads:
+            t.start()
+
+    async def _shutdown(self) -> None:
+        reason = self._stop_reason or "shutdown"
+        if self._handback_task is not None and not self._handback_task.done():
+            try:
+                await asyncio.wait_for(asyncio.shield(self._handback_task), 1.0)
+            except (asyncio.TimeoutError, Exception):
+                pass
+        if self._engaged:
+            self.link.disable_commanding()
+            self._transition(S.HANDING_BACK, f"{reason}: offboard stop -> HOLD")
+            res = await self.link.stop_offboard(timeout_s=1.0)
+            self._engaged = False
+            if not res.ok:
+                self.counters.handback_failures += 1
+                log.error("hand-back on shutdown failed (%s): PX4's offboard-loss failsafe takes over", res.reason)
+        self.link.disable_commanding()
+        for t in (self._start_task, self._arm_task):
+            if t is not None and not t.done():
+                t.cancel()
+        self._threads_stop.set()
+        for t in getattr(self, "_threads", []):
+            t.join(timeout=0.5)
+        if self.camera is not None:
+            try:
+                self.camera.close()
+            except Exception as e:
+                log.warning("camera close: %s", e)
+        self.link.close()
+        self._transition(S.DONE, reason)
+
+    async def _control_loop(self) -> None:
+        """Ticks paced by a clock thread on absolute monotonic deadlines.
+
+        asyncio's selector rounds timeouts to whole milliseconds and each wake-up costs a little,
+        so ``sleep(deadline - now)`` lets the phase walk (10.2-10.4 ms median period measured
+        here at 100 Hz).  ``time.sleep`` in a thread is precise to ~0.1 ms; it only sets an
+        Event (idempotent: a stalled loop never gets a burst of queued ticks).
+        """
+        dt = 1.0 / self.profile.controller.rate_hz
+        tick = asyncio.Event()
+        loop = self._loop
+
+        def clock() -> None:
+            t_next = time.monotonic()
+            while not self._threads_stop.is_set() and not self._stop_event.is_set():
+                t_next += dt
+                d = t_next - time.monotonic()
+                if d > 0:
+                    time.sleep(d)
+                elif d < -dt:
+                    t_next = time.monotonic()  # far behind: resync, never catch up in a burst
+                try:
+                    loop.call_soon_threadsafe(tick.set)
+                except RuntimeError:  # loop closed
+                    return
+
+        self._clock = threading.Thread(target=clock, name="companion-clock", daemon=True)
+        self._clock.start()
+        stop_wait = asyncio.ensure_future(self._stop_event.wait())
+        last = time.monotonic()
+        try:
+            while not self._stop_event.is_set() and self.state != S.DONE:
+                tick_wait = asyncio.ensure_future(tick.wait())
+                await asyncio.wait({tick_wait, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+                if not tick_wait.done():
+                    tick_wait.cancel()
+                    break
+                tick.clear()
+                now = time.monotonic()
+                if now - last > 1.5 * dt:
+                    self.counters.overruns += 1
+                    self.counters.max_late_ms = max(self.counters.max_late_ms, (now - last - dt) * 1e3)
+                last = now
+                try:
+                    self._tick(now)
+                except Exception:  # a bug in a tick must end in a hand-back, not a crash
+                    log.exception("control tick failed")
+                    self._begin_handback("internal error in the control tick")
+                self.counters.ticks += 1
+        finally:
+            stop_wait.cancel()
+
+    # ------------------------------------------------------------------ threads
+    def _watchdog(self) -> None:
+        """Freshness of what was last SENT: catches a stalled loop, whatever stalled it."""
+        max_age = self.profile.safety.command_max_age_s
+        period = min(0.005, max_age / 10)
+        while not self._threads_stop.wait(period):
+            link = self.link
+            if not link.commanding:
+                continue
+            age = time.monotonic() - link.last_sent_t_s
+            if age <= max_age:
+                continue
+            reason = f"watchdog: no fresh command for {age * 1e3:.0f} ms (limit {max_age * 1e3:.0f} ms)"
+            if self._engaged:
+                res = link.emergency_stop()  # disables sending first, then offboard stop -> HOLD
+                reason += f"; offboard stop -> HOLD: {res.reason}"
+            else:
+                link.disable_commanding()
+            log.error("%s", reason)
+            self._watchdog_reason = reason
+
+    def _perception_worker(self) -> None:
+        cam, per, trk = self.camera, self.perception, self.tracker
+        while not self._threads_stop.is_set():
+            frame = cam.latest()
+            if frame is None:
+                self._threads_stop.wait(0.002)
+                continue
+            self._last_frame_t = time.monotonic()
+            self._frame = frame
+            self.counters.frames += 1
+            self._notify("on_frame", frame)
+            if per is None:
+                continue
+            mask = None
+            if trk is not None and self._selected:
+                with self._tracker_lock:
+                    mask = trk.mask_box()
+            try:
+                dets = per.process(frame, mask)
+            except Exception as e:
+                self.counters.perception_errors += 1
+                if self.counters.perception_errors <= 3:
+                    log.error("perception failed on frame %d: %s", frame.seq, e)
+                continue
+            self._dets = dets
+            self._notify("on_detections", frame, dets)
+            if trk is None:
+                continue
+            est = None
+            try:
+                with self._tracker_lock:
+                    if self._pending_point is not None:
+                        (x, y), self._pending_point = self._pending_point, None
+                        est = trk.select_point(dets, x, y)
+                        self._selected = est.state != TrackState.IDLE
+                        log.info("target selected at (%.0f, %.0f): %s", x, y, est.state.value)
+                    elif self._selected:
+                        est = trk.update(dets)
+            except Exception as e:
+                self.counters.tracker_errors += 1
+                log.error("tracker update failed: %s", e)
+            if est is not None:
+                self._estimate = est
+                self._notify("on_estimate", est)
+
+    # ------------------------------------------------------------------ the tick
+    def _tick(self, now: float) -> None:
+        link = self.link
+        imu = link.imu()
+        if imu is not None and imu.t_s != self._last_imu_t:
+            self._last_imu_t = imu.t_s
+            self._notify("on_imu", imu)
+        self._handle_prompts()
+        est = self._predict(now, imu)
+        track = effective_track_state(est, self._selected)
+        if self.camera is not None and self.tracker is not None and self._selected:
+            lost_for = now - self._last_frame_t
+            if lost_for > self.profile.tracker.coast_timeout_s:
+                track = TrackState.LOST  # camera loss: no frame for longer than the coast budget
+        if self._watchdog_reason is not None:
+            reason, self._watchdog_reason = self._watchdog_reason, None
+            self.counters.watchdog_trips += 1
+            self._engaged = False  # the watchdog already requested HOLD
+            self._begin_handback(reason, request_hold=False)
+            return
+        st = self.state
+        if st in (S.HANDING_BACK, S.DONE, S.CONNECTING):
+            return
+        if st in COMMANDING:
+            problem = self._link_problem(now, imu)
+            if problem is not None:
+                self._begin_handback(problem)
+                return
+        if st in ENGAGED and self._pilot_check(now):
+            return
+        if st == S.WAITING_FOR_TARGET:
+            self._waiting(now, track)
+        elif st == S.ARMED_STREAMING:
+            if track in (TrackState.IDLE, TrackState.LOST):
+                link.disable_commanding()
+                self._cancel_start()
+                self._transition(S.WAITING_FOR_TARGET, f"target {track.value} before OFFBOARD")
+                return
+            if (self.profile.safety.offboard_request == "auto" and self._start_task is None
+                    and now - self._stream_t0 >= self.profile.safety.pre_offboard_stream_s):
+                self.counters.offboard_requests += 1
+                log.info("requesting OFFBOARD after %.2f s of setpoints", now - self._stream_t0)
+                self._start_task = asyncio.ensure_future(self._start_offboard())
+            elif self.profile.safety.offboard_request == "pilot" and link.flight_mode == "OFFBOARD":
+                self._engage(now, "pilot switched to OFFBOARD")
+            if self.state == S.ARMED_STREAMING:
+                self._command(self._pre_stream, est, imu, now)
+        elif st in (S.OFFBOARD_TRACKING, S.COASTING):
+            if track == TrackState.LOST or track == TrackState.IDLE:
+                self._lost_t = now
+                self._level_out.reset()
+                self._transition(S.LOST, f"target {track.value}: level at hover for {self.profile.safety.level_out_s:g} s")
+                self._command(self._level_out, est, imu, now)
+                return
+            if st == S.OFFBOARD_TRACKING and track == TrackState.COASTING:
+                self._transition(S.COASTING, "target not seen: coasting on the EKF prediction")
+            elif st == S.COASTING and track == TrackState.TRACKING:
+                self._transition(S.OFFBOARD_TRACKING, "target re-acquired")
+            self._command(self.command_source, est, imu, now)
+        elif st == S.LOST:
+            if now - self._lost_t >= self.profile.safety.level_out_s:
+                self._begin_handback("target lost: level-out done")
+            else:
+                self._command(self._level_out, est, imu, now)
+
+    def _predict(self, now, imu):
+        trk = self.tracker
+        if trk is None or not self._selected:
+            return None if trk is None else self._estimate
+        try:
+            with self._tracker_lock:
+                est = trk.predict(now, None if imu is None else np.asarray(imu.gyro_frd_radps))
+        except Exception as e:
+            self.counters.tracker_errors += 1
+            log.error("tracker predict failed: %s", e)
+            return self._estimate
+        self._estimate = est
+        self._notify("on_estimate", est)
+        return est
+
+    def _link_problem(self, now, imu, count: bool = True) -> str | None:
+        link, c = self.link, self.counters
+        if not link.connected:
+            c.link_losses += count
+            return f"autopilot heartbeat lost (> {self.profile.link.heartbeat_lost_s:g} s)"
+        p = link.telemetry_problem(now)
+        if p is None and (imu is None or not imu.is_finite()):
+            p = "non-finite attitude / rate telemetry"
+        if p is not None:
+            c.telemetry_stale += count
+        return p
+
+    def _pilot_check(self, now: float) -> bool:
+        mode = self.link.flight_mode
+        if mode == "OFFBOARD":
+            self._seen_offboard = True
+            return False
+        if self._seen_offboard:
+            self.counters.pilot_takeovers += 1
+            self._yield(f"PX4 left OFFBOARD (now {mode}): the pilot / PX4 has control, yielding")
+            return True
+        if now - self._engaged_t > 3.0:
+            self._yield(f"PX4 never reported OFFBOARD after the start was accepted (mode {mode})")
+            return True
+        return False
+
+    def _yield(self, reason: str) -> None:
+        """The pilot (or PX4's failsafe) took over: stop commanding, no mode request, no re-engage."""
+        self.link.disable_commanding()
+        self._engaged = False
+        self._release_target()
+        self._after_handback(reason)
+
+    def _waiting(self, now: float, track: TrackState) -> None:
+        if track != TrackState.TRACKING or self._link_problem(now, self.link.imu(), count=False) is not None:
+            return
+        if self.profile.safety.arm and not self.link.armed:
+            if self._arm_task is None:
+                self._arm_task = asyncio.ensure_future(self._arm())
+            return
+        self._stream_t0 = now
+        self._start_task = None
+        self._pre_stream.reset()
+        self.command_source.reset()
+        self.link.enable_commanding()
+        self._transition(S.ARMED_STREAMING, "target selected: streaming hover setpoints before OFFBOARD")
+        self._command(self._pre_stream, self._estimate, self.link.imu(), now)
+
+    def _handle_prompts(self) -> None:
+        for p in self.inbox.take():
+            self.counters.prompts += 1
+            if isinstance(p, Release):
+                if self.state in COMMANDING:
+                    self._begin_handback("operator released the target")
+                else:
+                    self._release_target()
+            elif self.state in (S.HANDING_BACK, S.DONE):
+                log.warning("prompt %s ignored while %s", p, self.state.value)
+            elif self.tracker is None:
+                self._selected = True
+                log.info("target selected by %s (no tracker: the command source flies alone)", p)
+            elif isinstance(p, PointPrompt):
+                if self.perception is None:
+                    log.warning("point prompt ignored: no perception to find a box at it")
+                    continue
+                with self._tracker_lock:
+                    self._pending_point = (p.x_px, p.y_px)
+            elif isinstance(p, BoxPrompt):
+                with self._tracker_lock:
+                    est = self.tracker.select_box(np.asarray(p.box_xywh_px, float), self._dets)
+                self._selected = est.state != TrackState.IDLE
+                self._estimate = est
+
+    def _command(self, source, est, imu, now: float) -> None:
+        if imu is None:
+            self._begin_handback("no telemetry to command from")
+            return
+        try:
+            cmd = source.step(est, imu, now)
+        except Exception as e:
+            self.counters.rejected_commands += 1
+            self._begin_handback(f"command source {type(source).__name__} raised {type(e).__name__}: {e}")
+            return
+        c = self.profile.controller
+        safe = sanitize(cmd, c.thrust_min_01, c.thrust_max_01, c.tilt_max_deg) if cmd is not None else None
+        if safe is None:
+            self.counters.rejected_commands += 1
+            self._begin_handback(f"non-finite command from {type(source).__name__}: never sent")
+            return
+        t_send = time.monotonic()
+        age = t_send - float(cmd.t_s)
+        if not (age <= self.profile.safety.command_max_age_s):
+            self.counters.rejected_commands += 1
+            self._begin_handback(f"command {age * 1e3:.0f} ms old (limit {self.profile.safety.command_max_age_s * 1e3:.0f} ms)")
+            return
+        if self.link.send_attitude(safe):
+            self._last_cmd = safe
+            self._notify("on_command", safe, t_send)
+
+    # ------------------------------------------------------------------ offboard / arming / hand-back
+    def _engage(self, now: float, reason: str) -> None:
+        self._engaged, self._seen_offboard, self._engaged_t = True, False, now
+        self.command_source.reset()
+        self._transition(S.OFFBOARD_TRACKING, reason)
+
+    def _cancel_start(self) -> None:
+        if self._start_task is not None and not self._start_task.done():
+            self._start_task.cancel()
+        self._start_task = None
+
+    async def _start_offboard(self) -> None:
+        res = await self.link.start_offboard()
+        if self.state != S.ARMED_STREAMING:
+            if res.ok:  # we gave up meanwhile: do not leave PX4 in OFFBOARD without us
+                log.warning("OFFBOARD granted after the app gave up: offboard stop -> HOLD")
+                await self.link.stop_offboard()
+            return
+        if res.ok:
+            self._engage(time.monotonic(), "OFFBOARD accepted by PX4")
+        else:
+            self.counters.offboard_refused += 1
+            self.link.disable_commanding()
+            self._release_target()
+            log.error("OFFBOARD refused by the autopilot (%s): not retrying; PX4 keeps its mode", res.reason)
+            self._transition(S.WAITING_FOR_TARGET, f"offboard refused by the autopilot: {res.reason}")
+
+    async def _arm(self) -> None:
+        res = await self.link.arm()
+        if not res.ok:
+            self.counters.arm_failures += 1
+            self._release_target()
+            log.error("arming refused (%s): target released", res.reason)
+        self._arm_task = None
+
+    def _release_target(self) -> None:
+        self._selected = False
+        self._pending_point = None
+        if self.tracker is not None:
+            try:
+                with self._tracker_lock:
+                    self.tracker.release()
+            except Exception as e:
+                log.error("tracker release failed: %s", e)
+        self._estimate = None
+
+    def _begin_handback(self, reason: str, request_hold: bool = True) -> None:
+        """Stop commanding NOW (synchronously), then offboard stop -> HOLD in a task."""
+        self.link.disable_commanding()
+        self._cancel_start()
+        if self.state in (S.HANDING_BACK, S.DONE):
+            return
+        was_engaged = self._engaged
+        self.counters.handbacks += 1
+        self._transition(S.HANDING_BACK, reason)
+        self._release_target()
+        self._handback_task = asyncio.ensure_future(self._finish_handback(reason, request_hold and was_engaged))
+
+    async def _finish_handback(self, reason: str, request_hold: bool) -> None:
+        if request_hold:
+            res = await self.link.stop_offboard()
+            if not res.ok:
+                self.counters.handback_failures += 1
+                log.error("offboard stop -> HOLD failed (%s); no setpoints are sent, so PX4's offboard-loss "
+                          "failsafe takes over", res.reason)
+        self._engaged = False
+        self._after_handback(f"handed back to PX4 ({reason})")
+
+    def _after_handback(self, reason: str) -> None:
+        self.command_source.reset()
+        if self.profile.safety.exit_when_done:
+            self._transition(S.DONE, reason)
+            self.request_stop(reason)
+        else:
+            self._transition(S.WAITING_FOR_TARGET, reason)

@@ -1,0 +1,325 @@
+"""The MAVLink link to PX4 through MAVSDK >= 4 (the native binding: ctypes over libcmavsdk).
+
+Promises
+--------
+* :meth:`AutopilotLink.connect` adds the profile's connection URL (udpin://, udpout://,
+  serial://...), waits ``link.autopilot_timeout_s`` for an autopilot and raises
+  :class:`LinkError` with a message an operator can act on; then raises the attitude,
+  angular-velocity and IMU rates to ``link.telemetry_rate_hz``.
+* Telemetry is kept as the NEWEST sample only: MAVSDK's callbacks (on its own thread) overwrite
+  small holders; no queue exists that could grow.  We subscribe on the synchronous plugins under
+  the asyncio wrappers (``TelemetryAsync._plugin``) on purpose: the asyncio generators hand every
+  sample to the loop through an unbounded queue and wake the loop each time (600 wake-ups/s at
+  200 Hz x 3 streams), which is both a backlog risk and jitter.  Sample times ``t_s`` are
+  ``time.monotonic()`` at arrival.
+* :meth:`send_attitude` converts our ``q_frd_to_ned`` to the ZYX roll / pitch / yaw degrees that
+  ``Attitude(roll_deg, pitch_deg, yaw_deg, thrust_value)`` takes and queues it with the
+  synchronous plugin call (about 150 us, no thread-pool hop at 100 Hz).  It is thread-safe and
+  refuses to send while commanding is disabled: :meth:`emergency_stop` (callable from any thread,
+  used by the app's watchdog thread) disables it FIRST, then asks PX4 for HOLD, so MAVSDK's own
+  20 Hz re-send of the last setpoint can never keep flying a stale command.
+* Offboard start / stop and arm use MAVSDK's ``*_async`` callbacks (never a blocked executor
+  thread, so shutdown cannot hang on a lost link) with ``link.command_timeout_s``.
+* :meth:`close` destroys the plugins and the Mavsdk instance (idempotent).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.config import LinkConfig
+from companion.frames import euler_zyx_from_quat
+from companion.messages import AttitudeThrust, ImuSample
+
+log = logging.getLogger("companion.autopilot")
+_mavsdk_log = logging.getLogger("companion.mavsdk")
+_log_routed = False
+
+
+class LinkError(Exception):
+    """The autopilot link cannot be used (bad URL, no autopilot, ...): a clear, final message."""
+
+
+class Latest:
+    """Newest-sample holder written by MAVSDK's thread, read by the loop (attribute writes are atomic)."""
+
+    __slots__ = ("value", "t_s", "count")
+
+    def __init__(self):
+        self.value = None
+        self.t_s = -math.inf
+        self.count = 0
+
+    def set(self, value, _ud=None) -> None:
+        self.t_s = time.monotonic()
+        self.value = value
+        self.count += 1
+
+    def age_s(self, now: float) -> float:
+        return now - self.t_s
+
+
+@dataclass
+class CommandResult:
+    ok: bool
+    reason: str = ""
+
+
+def _route_mavsdk_logs() -> None:
+    """MAVSDK's C++ log lines go to Python logging (debug for info, as is) instead of stderr."""
+    global _log_routed
+    if _log_routed:
+        return
+    from mavsdk.logging import LogLevel, log_subscribe
+
+    levels = {LogLevel.DEBUG: logging.DEBUG, LogLevel.INFO: logging.DEBUG, LogLevel.WARN: logging.WARNING,
+              LogLevel.ERROR: logging.ERROR}
+
+    def handler(level, message, file, line):
+        _mavsdk_log.log(levels.get(level, logging.INFO), "%s", message)
+        return True
+
+    log_subscribe(handler)
+    _log_routed = True
+
+
+def attitude_angles_deg(q_frd_to_ned: np.ndarray) -> tuple[float, float, float]:
+    """ZYX roll, pitch, yaw in degrees of an FRD->NED quaternion: what MAVSDK's Attitude takes."""
+    r, p, y = euler_zyx_from_quat(q_frd_to_ned)
+    return math.degrees(r), math.degrees(p), math.degrees(y)
+
+
+class AutopilotLink:
+    """One PX4 through MAVSDK.  Create, ``await connect()``, use, ``close()``."""
+
+    def __init__(self, cfg: LinkConfig, connect_url: str | None = None):
+        self.cfg = cfg
+        self.url = connect_url or cfg.connect_url
+        self._mavsdk = None
+        self._system = None
+        self._tel = self._off = self._act = None  # every plugin wrapper stays referenced
+        self.attitude_q = Latest()  # mavsdk Quaternion
+        self.rates = Latest()  # AngularVelocityBody
+        self.imu_raw = Latest()  # Imu (HIGHRES_IMU)
+        self.flight_mode_h = Latest()  # FlightMode
+        self.armed_h = Latest()  # bool
+        self.connected_h = Latest()  # bool
+        self._cmd_lock = threading.Lock()
+        self._commanding = False
+        self._closed = False
+        self.sent = 0
+        self.last_sent_t_s = -math.inf
+        self.send_errors = 0
+
+    # ------------------------------------------------------------------ connection
+    async def connect(self) -> None:
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        _route_mavsdk_logs()
+        cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        self._mavsdk = Mavsdk(cfg)
+        try:
+            await self._mavsdk.add_any_connection(self.url)
+        except MavsdkConnectionError as e:
+            raise LinkError(f"cannot open the autopilot connection {self.url!r}: {e} "
+                            "(expected udpin://HOST:PORT, udpout://HOST:PORT or serial:///dev/X:BAUD)") from None
+        system = await self._mavsdk.first_autopilot(timeout_s=self.cfg.autopilot_timeout_s)
+        if system is None:
+            raise LinkError(f"no autopilot heartbeat on {self.url} within {self.cfg.autopilot_timeout_s:g} s: "
+                            "is PX4 running, and is its MAVLink instance sending to this address/port?")
+        self._system = system
+        self._tel, self._off, self._act = TelemetryAsync(system), OffboardAsync(system), ActionAsync(system)
+        tp = self._tel._plugin
+        self._subs = [
+            tp.subscribe_attitude_quaternion(self.attitude_q.set),
+            tp.subscribe_attitude_angular_velocity_body(self.rates.set),
+            tp.subscribe_imu(self.imu_raw.set),
+            tp.subscribe_flight_mode(self.flight_mode_h.set),
+            tp.subscribe_armed(self.armed_h.set),
+        ]
+        self.connected_h.set(True)
+        self._conn_sub = system._system.subscribe_is_connected(self.connected_h.set)
+        try:
+            log.info("autopilot found on %s: %s", self.url, await system.autopilot_type())
+        except Exception:  # informational only
+            pass
+        await self.set_rates(self.cfg.telemetry_rate_hz)
+
+    async def set_rates(self, rate_hz: float) -> None:
+        calls = [self._tel.set_rate_attitude_quaternion, self._tel.set_rate_attitude_euler, self._tel.set_rate_imu]
+        res = await asyncio.gather(*(asyncio.wait_for(c(rate_hz), self.cfg.command_timeout_s + 1.0) for c in calls),
+                                   return_exceptions=True)
+        for c, r in zip(calls, res):
+            if isinstance(r, BaseException):
+                log.warning("telemetry %s(%g Hz) failed: %s", c.__name__, rate_hz, r)
+
+    # ------------------------------------------------------------------ telemetry
+    @property
+    def connected(self) -> bool:
+        return bool(self.connected_h.value) and not self._closed
+
+    @property
+    def flight_mode(self) -> str:
+        v = self.flight_mode_h.value
+        return "UNKNOWN" if v is None else getattr(v, "name", str(v))
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.armed_h.value)
+
+    def telemetry_problem(self, now: float) -> str | None:
+        """None when attitude and rates are fresh and finite, else why not."""
+        stale = self.cfg.telemetry_stale_s
+        if self.attitude_q.value is None or self.rates.value is None:
+            return "no attitude / angular-velocity telemetry yet"
+        a_age, r_age = self.attitude_q.age_s(now), self.rates.age_s(now)
+        if a_age > stale:
+            return f"attitude telemetry stale ({a_age * 1e3:.0f} ms > {stale * 1e3:.0f} ms)"
+        if r_age > stale:
+            return f"angular-velocity telemetry stale ({r_age * 1e3:.0f} ms > {stale * 1e3:.0f} ms)"
+        return None
+
+    def imu(self) -> ImuSample | None:
+        """The newest attitude + body rates (+ specific force), or None before the first sample."""
+        q, w = self.attitude_q.value, self.rates.value
+        if q is None or w is None:
+            return None
+        gyro = np.array([w.roll_rad_s, w.pitch_rad_s, w.yaw_rad_s], float)
+        t = max(self.attitude_q.t_s, self.rates.t_s)
+        accel = None
+        raw = self.imu_raw.value
+        if raw is not None and now_fresh(self.imu_raw, self.cfg.telemetry_stale_s):
+            a = raw.acceleration_frd
+            accel = np.array([a.forward_m_s2, a.right_m_s2, a.down_m_s2], float)
+            if self.imu_raw.t_s > t:  # the fresher gyro wins
+                g = raw.angular_velocity_frd
+                gyro = np.array([g.forward_rad_s, g.right_rad_s, g.down_rad_s], float)
+                t = self.imu_raw.t_s
+        return ImuSample(t_s=t, gyro_frd_radps=gyro, q_frd_to_ned=np.array([q.w, q.x, q.y, q.z], float),
+                         accel_frd_mps2=accel)
+
+    def imu_autopilot_t_s(self) -> float | None:
+        """The autopilot's timestamp (s since its boot) of the newest HIGHRES_IMU, for latency checks."""
+        raw = self.imu_raw.value
+        return None if raw is None else raw.timestamp_us * 1e-6
+
+    # ------------------------------------------------------------------ commanding
+    def enable_commanding(self) -> None:
+        """Allow sends; the freshness clock starts now (the first send follows in the same tick)."""
+        with self._cmd_lock:
+            self.last_sent_t_s = time.monotonic()
+            self._commanding = not self._closed
+
+    def disable_commanding(self) -> None:
+        with self._cmd_lock:
+            self._commanding = False
+
+    @property
+    def commanding(self) -> bool:
+        return self._commanding
+
+    def send_attitude(self, cmd: AttitudeThrust) -> bool:
+        """Queue one (already sanitised) setpoint.  False when commanding is disabled or it failed."""
+        from mavsdk.plugins.offboard import Attitude
+
+        roll, pitch, yaw = attitude_angles_deg(cmd.q_frd_to_ned)
+        thrust = float(cmd.thrust_01)
+        if not (math.isfinite(roll) and math.isfinite(pitch) and math.isfinite(yaw) and math.isfinite(thrust)):
+            return False  # never reaches MAVSDK, which does not validate (mavsdk.md)
+        with self._cmd_lock:
+            if not self._commanding or self._off is None:
+                return False
+            try:
+                self._off._plugin.set_attitude(Attitude(roll, pitch, yaw, thrust))
+            except Exception as e:  # OffboardError / RuntimeError after destroy
+                self.send_errors += 1
+                log.warning("set_attitude failed: %s", e)
+                return False
+            self.sent += 1
+            self.last_sent_t_s = time.monotonic()
+        return True
+
+    async def _await_result(self, start_async, ok_value, timeout_s: float):
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+
+        def done(result, _ud=None):
+            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(result))
+
+        start_async(done)
+        try:
+            result = await asyncio.wait_for(fut, timeout_s)
+        except asyncio.TimeoutError:
+            return CommandResult(False, f"no answer within {timeout_s:g} s")
+        name = getattr(result, "name", str(result))
+        return CommandResult(result == ok_value, name)
+
+    async def start_offboard(self) -> CommandResult:
+        from mavsdk.plugins.offboard import OffboardResult
+
+        if self._off is None or self._closed:
+            return CommandResult(False, "link closed")
+        return await self._await_result(self._off._plugin.start_async, OffboardResult.SUCCESS,
+                                        self.cfg.command_timeout_s)
+
+    async def stop_offboard(self, timeout_s: float | None = None) -> CommandResult:
+        """Stop commanding, then offboard stop (PX4 -> HOLD)."""
+        from mavsdk.plugins.offboard import OffboardResult
+
+        self.disable_commanding()
+        if self._off is None or self._closed:
+            return CommandResult(False, "link closed")
+        return await self._await_result(self._off._plugin.stop_async, OffboardResult.SUCCESS,
+                                        timeout_s or self.cfg.command_timeout_s)
+
+    def emergency_stop(self) -> CommandResult:
+        """From any thread: stop commanding at once, then ask PX4 for HOLD (blocks up to MAVSDK's 2 s)."""
+        self.disable_commanding()
+        off = self._off
+        if off is None or self._closed:
+            return CommandResult(False, "link closed")
+        try:
+            off._plugin.stop()
+            return CommandResult(True, "SUCCESS")
+        except Exception as e:
+            return CommandResult(False, str(getattr(e, "result", e)))
+
+    async def arm(self) -> CommandResult:
+        from mavsdk.plugins.action import ActionResult
+
+        if self._act is None or self._closed:
+            return CommandResult(False, "link closed")
+        return await self._await_result(self._act._plugin.arm_async, ActionResult.SUCCESS, self.cfg.command_timeout_s)
+
+    # ------------------------------------------------------------------ teardown
+    def close(self) -> None:
+        with self._cmd_lock:
+            self._commanding = False
+            if self._closed:
+                return
+            self._closed = True
+        for p in (self._off, self._act, self._tel):
+            try:
+                if p is not None:
+                    p.destroy()
+            except Exception as e:  # teardown must go on
+                log.debug("plugin destroy: %s", e)
+        if self._mavsdk is not None:
+            try:
+                self._mavsdk.destroy()
+            except Exception as e:
+                log.debug("mavsdk destroy: %s", e)
+
+
+def now_fresh(holder: Latest, stale_s: float) -> bool:
+    return holder.age_s(time.monotonic()) <= stale_s
