@@ -146,6 +146,13 @@ class StandoffConfig(_Section):
     size_noise_px: Pos = 2.0  # std of the measured box height, for the ln-size Kalman filter
     rate_process_noise: Pos = 1.0  # process noise of that filter's growth rate (1/s^3)
     assumed_target_height_m: NonNeg = 0.0  # prior target height for a metric speed bound; 0 = unknown
+    # Stand-off mode's own lateral / vertical PD gains (px -> m/s^2, px/s -> m/s^2): the paper's
+    # are nearly undamped on a PX4 vehicle (kd/kp = 3 ms on e_h), which limit-cycles near a target.
+    kp_phi: NonNeg = 0.01
+    kd_phi: NonNeg = 0.008
+    kp_tau: NonNeg = 0.012
+    kd_tau: NonNeg = 0.01
+    view_margin_deg: NonNeg = 3.0  # forward push bounded so the pitch keeps the whole box this far inside the view
 
 
 class ControllerConfig(_Section):
