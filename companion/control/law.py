@@ -98,6 +98,17 @@ def desired_force(mass_kg: float, R_flu_to_enu: np.ndarray, a_flu: np.ndarray) -
     return mass_kg * (np.asarray(R_flu_to_enu) @ np.asarray(a_flu) + GRAVITY_MPS2 * E3)
 
 
+def desired_force_level(mass_kg: float, psi_enu_rad: float, a_flu: np.ndarray) -> np.ndarray:
+    """Stand-off mode's variant: the push and the lateral term act in the LEVEL heading frame
+    (yaw-only rotation) and the vertical term along world up,
+    f_d = m (R_psi [a_x, a_y, 0] + [0, 0, a_z + g]).  With the paper's R a, a forward push along a
+    nose-down body x also pushes down (-a sin theta: -2 m/s^2 at 5 m/s^2 and 25 deg), which the
+    vertical image loop must then fight; this form keeps altitude and approach decoupled."""
+    c, s = math.cos(psi_enu_rad), math.sin(psi_enu_rad)
+    a = np.asarray(a_flu, dtype=float)
+    return mass_kg * np.array([c * a[0] - s * a[1], s * a[0] + c * a[1], a[2] + GRAVITY_MPS2])
+
+
 def limit_force_tilt(f_d_enu: np.ndarray, tilt_max_rad: float, min_up_frac: float = 0.2,
                      mass_kg: float = 1.0) -> np.ndarray:
     """Keep f_d pointing up (at least ``min_up_frac`` of m g) and within ``tilt_max_rad`` of the

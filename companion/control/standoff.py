@@ -7,17 +7,19 @@ on what a monocular camera measures without knowing the target's size:
   rho = h / h*, so that d / d* = 1 / rho (d = range, d* = stand-off range, both unknown);
 * its rate of growth eta = d ln h / dt (1/s) = closing speed / range = 1 / time-to-contact.
 
-With e = d/d* - 1 = 1/rho - 1 (normalised range error) and de/dt = -eta / rho, the law is a PD on
-normalised range, plus two bounds:
+A PD on the normalised range error e = d/d* - 1 = 1/rho - 1 (de/dt = -eta/rho),
+a = k_s e - k_r eta / rho, is exactly a velocity loop on eta with the reference
+eta* = (k_s / k_r)(1 - rho) (i.e. dd/dt = -(k_s/k_r)(d - d*)), so the bounds go on the reference:
 
-    a_bar = k_s e - k_r eta / rho                          (k_s: gain_size_mps2, k_r: gain_rate_mps)
-            - k_r max(0, eta - 1/TTC_min) / rho            (time to contact never below TTC_min)
-            - k_v max(0, v_hat - v_max)                    (only with an assumed target height)
+    eta* = clip((k_s / k_r)(1 - rho), -1/TTC_min, min(1/TTC_min, v_max / d_hat))
+    a_bar = k_r (eta* - eta) / rho                     (k_s: gain_size_mps2, k_r: gain_rate_mps)
 
-clipped to +-accel_max_mps2.  v_hat = eta * d_hat with d_hat = f_y H_assumed / h, used only when
-``assumed_target_height_m`` > 0 (a prior, e.g. 1.7 m for a person): without it the speed is bounded
-in relative terms by the time-to-contact limit alone.  ln h and eta come from a small
-constant-velocity Kalman filter on ln h fed with the chosen detection's height, so the rate is
+clipped to +-accel_max_mps2: the time to contact never drops below TTC_min in steady approach,
+and with a prior target height the closing speed stays below v_max.  d_hat = f_y H_assumed / h is
+used only when ``assumed_target_height_m`` > 0 (e.g. 1.7 m for a person); without it the speed is
+bounded in relative terms by the time-to-contact limit alone.  rho is floored at
+1 / (1 + range_error_max) so a tiny far box does not ask for an unbounded push.  ln h and eta come
+from a small constant-velocity Kalman filter on ln h fed with the chosen detection's height, so the rate is
 not a raw difference of noisy boxes.  Units: m/s^2 out, forward along body x (FLU).
 """
 
@@ -26,9 +28,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-SPEED_GAIN_1PS = 1.5  # k_v: braking per m/s over the speed bound
-
 
 class LogSizeFilter:
     """Kalman filter on x = [ln h, d ln h / dt] with white-jerk-like process noise ``q``."""
@@ -99,18 +98,20 @@ class StandoffRegulator:
             self.filter.predict(t_s)
         h = math.exp(float(self.filter.x[0]))
         eta = float(self.filter.x[1])
-        rho = max(h / self.h_star_px, 1e-3)
-        e = float(np.clip(1.0 / rho - 1.0, -0.75, c.range_error_max))
-        a = c.gain_size_mps2 * e - c.gain_rate_mps * eta / rho
-        eta_max = 1.0 / c.min_time_to_contact_s
-        a -= c.gain_rate_mps * max(0.0, eta - eta_max) / rho
+        rho = max(h / self.h_star_px, 1.0 / (1.0 + c.range_error_max))
+        e = 1.0 / rho - 1.0
+        lam = c.gain_size_mps2 / max(c.gain_rate_mps, 1e-6)
+        eta_lim = 1.0 / c.min_time_to_contact_s
+        eta_hi = eta_lim
         v_hat = math.nan
         if c.assumed_target_height_m > 0.0:
             d_hat = self.fy_px * c.assumed_target_height_m / h
             v_hat = eta * d_hat
-            a -= SPEED_GAIN_1PS * max(0.0, v_hat - c.speed_max_mps)
+            eta_hi = min(eta_hi, c.speed_max_mps / d_hat)
+        eta_ref = float(np.clip(lam * (1.0 - rho), -eta_lim, eta_hi))
+        a = c.gain_rate_mps * (eta_ref - eta) / rho
         a = float(np.clip(a, -c.accel_max_mps2, c.accel_max_mps2))
         info = {"standoff_rho": rho, "standoff_e": e, "eta_1ps": eta,
-                "ttc_s": (1.0 / eta) if eta > 1e-6 else math.inf, "closing_speed_mps": v_hat,
+                "ttc_s": (1.0 / eta) if eta > 1e-6 else math.inf, "closing_speed_mps": v_hat, "eta_ref_1ps": eta_ref,
                 "a_bar_mps2": a}
         return a, info

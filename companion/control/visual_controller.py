@@ -5,7 +5,9 @@ an :class:`AttitudeThrust` for PX4 (q FRD->NED, thrust 0..1).  What it promises:
 
 * TRACKING: the law, with tilt (on f_d), thrust range, lateral/vertical correction and yaw-rate
   limits (the yaw offset psi_d - psi is bounded by yaw_rate_max / MC_YAW_P).  ``mode`` "paper":
-  a_bar = pitch_accel_mps2 (constant push); "standoff": a_bar from :mod:`standoff`.
+  a_bar = pitch_accel_mps2 (constant push), the paper's gains; "standoff": a_bar from
+  :mod:`standoff`, the stand-off section's better-damped lateral / vertical gains, and the force
+  built in the level heading frame (``law.desired_force_level``).
 * COASTING: the forward push decays as exp(-t_coast / coast_decay_s); lateral, vertical and yaw
   corrections keep running on the EKF prediction but never exceed, per axis, the magnitude they
   had at the last TRACKING step.
@@ -28,6 +30,7 @@ import numpy as np
 from companion.control import law
 from companion.control.standoff import StandoffRegulator
 from companion.frames import (
+    GRAVITY_MPS2,
     PinholeCamera,
     euler_zyx_from_quat,
     quat_from_euler_zyx,
@@ -46,10 +49,17 @@ class VisualController:
         self.cfg = cfg
         self.camera = camera
         self.mode: str = cfg.mode
-        self.gains = law.Gains(cfg.kp_phi, cfg.kd_phi, cfg.kp_tau, cfg.kd_tau, cfg.kp_psi, cfg.kd_psi)
+        self.paper_gains = law.Gains(cfg.kp_phi, cfg.kd_phi, cfg.kp_tau, cfg.kd_tau, cfg.kp_psi, cfg.kd_psi)
+        so = cfg.standoff
+        self.standoff_gains = law.Gains(so.kp_phi, so.kd_phi, so.kp_tau, so.kd_tau, cfg.kp_psi, cfg.kd_psi)
         self.standoff = StandoffRegulator(cfg.standoff, camera.height_px, camera.fy_px)
         self._yaw_ned_last = 0.0
         self.reset()
+
+    @property
+    def gains(self) -> law.Gains:
+        """The paper's gains in "paper" mode; stand-off mode's own lateral/vertical PD otherwise."""
+        return self.standoff_gains if self.mode == "standoff" else self.paper_gains
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -146,6 +156,12 @@ class VisualController:
                 key = estimate.frame_seq if estimate.frame_seq >= 0 else tuple(np.round(mb, 3))
                 a_bar, sinfo = self.standoff.step(t_s, h_px, key)
                 info.update(sinfo)
+                # a fixed camera pitches with the push: bound it so the box stays in the view
+                half_box = math.atan2(0.5 * float(box[3]), self.camera.fy_px)
+                th = 0.5 * self.camera.vertical_fov_rad() - half_box - math.radians(cfg.standoff.view_margin_deg)
+                a_view = GRAVITY_MPS2 * math.tan(max(th, math.radians(3.0)))
+                a_bar = min(a_bar, a_view)
+                info["a_view_max_mps2"] = a_view
             else:
                 a_bar = cfg.pitch_accel_mps2
         self._state_last = state
@@ -164,7 +180,10 @@ class VisualController:
             psi_d = psi + yaw_off
         else:
             self._last_tracked = (a_bar, float(a[1]), float(a[2]), yaw_off)
-        f_d = law.desired_force(cfg.mass_kg, R_enu, a)
+        if self.mode == "standoff":
+            f_d = law.desired_force_level(cfg.mass_kg, psi, a)
+        else:
+            f_d = law.desired_force(cfg.mass_kg, R_enu, a)
         f_lim = law.limit_force_tilt(f_d, math.radians(cfg.tilt_max_deg), mass_kg=cfg.mass_kg)
         tau_d = law.thrust_along_body_z(f_lim, R_enu)
         thrust = law.normalized_thrust(tau_d, cfg.mass_kg, cfg.hover_thrust_01, cfg.thrust_min_01, cfg.thrust_max_01)
