@@ -21,6 +21,7 @@ Event lines (``k`` = kind; times ``t`` are the app's ``time.monotonic()`` second
     {"k":"cmd","t","sent","q":[w,x,y,z],"thrust","src","info"}          every command sent to PX4
     {"k":"state","t","old","new","reason"}                               flight state transitions
     {"k":"prompt","t","kind":"point"|"box"|"release","x","y"|"box"}     operator prompts
+    {"k":"trk","op",...}                    every tracker call with inputs and result (tap.py), if wrapped
     {"k":"drop","what","n"}                                              what the recorder had to drop
 
 Durability: each batch is written and flushed to the OS at once (a SIGTERM / SIGKILL / crash of the
@@ -204,13 +205,17 @@ class Recorder:
         self._put("cmd", ("cmd", command, sent_t_s))
 
     def on_state(self, old: str, new: str, reason: str, t_s: float) -> None:
-        self._put("state", ("state", {"k": "state", "t": t_s, "old": str(old), "new": str(new), "reason": str(reason)}))
+        self._put("state", ("raw", {"k": "state", "t": t_s, "old": str(old), "new": str(new), "reason": str(reason)}))
+
+    def on_tracker_call(self, event: dict) -> None:
+        """One tracker call (tap.py's RecordingTracker), in call order."""
+        self._put("trk", ("raw", event))
 
     def on_prompt(self, prompt: dict, t_s: float | None = None) -> None:
         """An operator prompt ({"kind": "point", "x", "y"} | {"kind": "box", "box"} | {"kind": "release"})."""
         ev = {"k": "prompt", "t": time.monotonic() if t_s is None else t_s}
-        ev.update(_f(prompt))
-        self._put("prompt", ("state", ev))
+        ev.update(prompt)
+        self._put("prompt", ("raw", ev))
 
     # ------------------------------------------------------------------ writer thread
     def _open_segment(self) -> None:
@@ -262,7 +267,7 @@ class Recorder:
             _, c, sent = item
             return {"k": "cmd", "t": c.t_s, "sent": sent, "q": _f(c.q_frd_to_ned), "thrust": _f(c.thrust_01),
                     "src": c.source, "info": _f(c.info)}
-        return item[1]
+        return _f(item[1])  # a plain dict event: made JSON-safe here, off the app's threads
 
     def _run(self) -> None:
         limit = int(self.cfg.rotate_mb * 1024 * 1024)
@@ -284,9 +289,15 @@ class Recorder:
                     if it is _STOP:
                         stop = True
                         continue
-                    ev = self._event(it)
+                    try:
+                        ev = self._event(it)
+                        line = json.dumps(ev, separators=(",", ":"), allow_nan=False)
+                    except (TypeError, ValueError, AttributeError) as e:  # one odd message, not the recording
+                        self.dropped["unserialisable"] = self.dropped.get("unserialisable", 0) + 1
+                        log.warning("recorder: cannot serialise %s: %s", it[0], e)
+                        continue
                     self.counts[ev["k"]] = self.counts.get(ev["k"], 0) + 1
-                    lines.append(json.dumps(ev, separators=(",", ":"), allow_nan=False))
+                    lines.append(line)
                 if self.dropped != self._dropped_written:
                     self._dropped_written = dict(self.dropped)
                     lines.append(json.dumps({"k": "drop", **self._dropped_written}))

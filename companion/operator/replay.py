@@ -1,7 +1,12 @@
 """Replay a flight recording (recorder.py): re-run perception and tracking, score it like `companion eval`.
 
-The recording's events are fed in their recorded order to a fresh perception + tracker built from a
-profile (the recording's own by default, or another one: another detector, other tracker weights):
+A fresh perception + tracker is built from a profile (the recording's own by default, or another
+one: another detector, other tracker weights), and every recorded frame's detections re-computed.
+
+When the app's tracker was wrapped in tap.py's RecordingTracker, the recording holds every tracker
+call in order ("calls" mode): the replay re-issues each (predict with the same time and gyro,
+update / select on the re-computed detections of the same frame, release) and compares each result
+with the live one.  Otherwise ("events" mode) it rebuilds the calls from the observer events:
 
 * ``imu``  -> ``tracker.predict(t, gyro)``;
 * ``det`` with an image -> ``perception.process(frame, mask)`` then ``tracker.update`` (or, on the
@@ -12,8 +17,9 @@ profile (the recording's own by default, or another one: another detector, other
 With the recording's own profile the mask box of the masked re-feed is the one the live run used
 (recorded), so a lossless (png) recording of a deterministic perception reproduces the live boxes.
 
-Per replayed frame the box compared is the tracker's estimate just before the next frame's
-detections arrive, for the live run (its last ``est`` event) and for the replay alike.  Metrics are
+Per replayed frame the box compared is the result of that frame's update / select ("calls"), or
+the estimate just before the next frame's detections arrive, live (its last ``est`` event) and
+replayed alike ("events").  Metrics are
 ``companion.eval.metrics.sequence_metrics``: replay vs the live tracker's boxes, and, when the
 recording has the simulator's truth boxes, replay vs truth and live vs truth.  A recording cut by
 SIGTERM / a crash (torn last line, no closing manifest) replays up to its last complete event.
@@ -122,30 +128,137 @@ def _selections(events: list[dict]) -> tuple[dict[int, tuple[float, float]], set
     return select_at, release_at
 
 
-def replay_recording(rec: Recording, profile=None, *, perception=None, tracker=None,
-                     use_recorded_masks: bool | None = None) -> dict[str, Any]:
-    """Re-run perception + tracking; returns {"rows": [...], "replayed": n, ...} (no metrics)."""
-    import cv2
-
+def _setup(rec: Recording, profile, perception, tracker):
     from companion.frames import PinholeCamera
     from companion.perception import build_perception
     from companion.tracking import Tracker
 
-    own = profile is None
     profile = profile or rec.profile()
-    if use_recorded_masks is None:
-        use_recorded_masks = own
     perception = perception or build_perception(profile)
     tracker = tracker or Tracker(profile.tracker, PinholeCamera.from_config(profile.camera))
+    return profile, perception, tracker
+
+
+class _Frames:
+    """Recorded images -> Frames -> (re-computed) detections, cached by frame seq."""
+
+    def __init__(self, rec: Recording, perception, use_recorded_masks: bool):
+        self.rec, self.perception, self.use_masks = rec, perception, use_recorded_masks
+        self.dets: dict[int, Any] = {}
+        self.images: dict[int, np.ndarray] = {}
+        self.truth: dict[int, list[float]] = {}
+        self.files: dict[int, str] = {}
+        self.missing = 0
+        self.perception_s = 0.0
+
+    def process(self, ev: dict, tracker) -> bool:
+        import cv2
+
+        if ev.get("file") is None:
+            return False  # subsampled or dropped image: nothing to re-run
+        img = cv2.imread(str(self.rec.dir / ev["file"]), cv2.IMREAD_COLOR)
+        if img is None:
+            self.missing += 1
+            return False
+        seq, truth = int(ev["seq"]), ev.get("truth")
+        frame = Frame(t_s=float(ev.get("ft", ev["t"])), seq=seq, image_bgr=img,
+                      truth_box_xywh_px=None if truth is None else tuple(_box(truth)))
+        if self.use_masks:
+            m = ev.get("mask")
+            mask = None if m is None else np.asarray(_box(m), float)
+        else:
+            mask = tracker.mask_box()
+        t0 = time.perf_counter()
+        self.dets[seq] = self.perception.process(frame, mask)
+        self.perception_s += time.perf_counter() - t0
+        for old in [k for k in self.dets if k < seq - 30]:  # keep memory bounded
+            self.dets.pop(old, None)
+            self.images.pop(old, None)
+        self.images[seq], self.truth[seq], self.files[seq] = img, _box(truth), ev["file"]
+        return True
+
+
+def _summary(rec: Recording, events: list[dict], rows: list[dict], frames: _Frames, profile, perception, **extra) -> dict:
+    return {"rows": rows, "replayed": len(rows), "missing_images": frames.missing, "perception_s": frames.perception_s,
+            "det_events": sum(1 for e in events if e.get("k") == "det"),
+            "image_events": sum(1 for e in events if e.get("k") == "det" and e.get("file")),
+            "last_event_t": max((float(e["t"]) for e in events if isinstance(e.get("t"), (int, float))), default=None),
+            "torn_lines": rec.torn_lines, "closed": bool(rec.manifest.get("closed")), "profile": profile.name,
+            "perception": getattr(perception, "name", type(perception).__name__), **extra}
+
+
+def replay_recording(rec: Recording, profile=None, *, perception=None, tracker=None,
+                     use_recorded_masks: bool | None = None) -> dict[str, Any]:
+    """Re-run perception + tracking; returns {"rows": [...], "replayed": n, "mode": ...} (no metrics).
+
+    "calls" mode (the recording has tap.py's ``trk`` events): the live tracker's calls are re-issued
+    one for one.  "events" mode (observer events only): predict at every IMU sample, update at every
+    frame, select / release where the live estimates changed (see the module docstring)."""
+    if use_recorded_masks is None:
+        use_recorded_masks = profile is None
+    profile, perception, tracker = _setup(rec, profile, perception, tracker)
+    frames = _Frames(rec, perception, use_recorded_masks)
+    if any(e.get("k") == "trk" for e in rec.events):
+        return _replay_calls(rec, profile, perception, tracker, frames)
+    return _replay_events(rec, profile, perception, tracker, frames)
+
+
+def _replay_calls(rec, profile, perception, tracker, frames: _Frames) -> dict[str, Any]:
+    rows: list[dict] = []
+    pred_err, preds, skipped = 0.0, 0, 0
+    for ev in rec.events:
+        k = ev.get("k")
+        if k == "det":
+            frames.process(ev, tracker)
+            continue
+        if k != "trk":
+            continue
+        op = ev.get("op")
+        out = ev.get("out") or {}
+        if op == "predict":
+            g = ev.get("gyro")
+            gyro = None if g is None else np.asarray([math.nan if v is None else v for v in g], float)
+            est = tracker.predict(float(ev["t"]), gyro)
+            lb, rb = _est_box(out.get("state", "idle"), out.get("box")), _est_box(est.state.value, est.box_xywh_px.tolist())
+            if all(math.isfinite(v) for v in lb + rb):
+                pred_err = max(pred_err, max(abs(a - b) for a, b in zip(lb, rb)))
+            preds += 1
+        elif op == "release":
+            tracker.release()
+        elif op in ("update", "select_point", "select_box"):
+            seq = ev.get("seq")
+            dets = frames.dets.get(seq) if seq is not None else None
+            if dets is None and op != "select_box":
+                skipped += 1  # its frame's image was not recorded
+                continue
+            img = frames.images.get(seq) if ev.get("img") else None
+            kw = {} if img is None else {"image_bgr": img}
+            if op == "update":
+                est = tracker.update(dets, **kw)
+            elif op == "select_point":
+                est = tracker.select_point(dets, float(ev["x"]), float(ev["y"]), **kw)
+            else:
+                est = tracker.select_box(np.asarray(_box(ev["box"]), float), dets, **kw)
+            if seq is None or seq not in frames.files:
+                continue
+            st = est.state.value
+            rows.append({"seq": int(seq), "t": float(ev.get("t") or dets.t_s), "op": op, "truth": frames.truth[seq],
+                         "image": frames.files[seq], "live_state": out.get("state", "idle"),
+                         "live_box": _est_box(out.get("state", "idle"), out.get("box")),
+                         "replay_state": st, "replay_box": _est_box(st, est.box_xywh_px.tolist())})
+    return _summary(rec, rec.events, rows, frames, profile, perception, mode="calls", predicts=preds,
+                    predict_max_abs_px=pred_err, skipped_calls=skipped,
+                    selections=sum(1 for r in rows if r["op"] != "update"),
+                    releases=sum(1 for e in rec.events if e.get("k") == "trk" and e.get("op") == "release"))
+
+
+def _replay_events(rec, profile, perception, tracker, frames: _Frames) -> dict[str, Any]:
     events = rec.events
     select_at, release_at = _selections(events)
-
     rows: list[dict] = []
     live_last: dict | None = None
     open_row: dict | None = None
     replay_est = None
-    missing = 0
-    t_perc = 0.0
 
     def close_row() -> None:
         if open_row is None:
@@ -170,38 +283,20 @@ def replay_recording(rec: Recording, profile=None, *, perception=None, tracker=N
         elif k == "est":
             live_last = ev
         elif k == "det":
-            if ev.get("file") is None:
-                continue  # subsampled or dropped image: nothing to re-run
-            path = rec.dir / ev["file"]
-            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if img is None:
-                missing += 1
+            if not frames.process(ev, tracker):
                 continue
             close_row()
-            truth = ev.get("truth")
-            frame = Frame(t_s=float(ev.get("ft", ev["t"])), seq=int(ev["seq"]), image_bgr=img,
-                          truth_box_xywh_px=None if truth is None else tuple(_box(truth)))
-            mask = tracker.mask_box()
-            if use_recorded_masks:
-                m = ev.get("mask")
-                mask = None if m is None else np.asarray(_box(m), float)
-            t0 = time.perf_counter()
-            dets = perception.process(frame, mask)
-            t_perc += time.perf_counter() - t0
+            seq = int(ev["seq"])
+            dets, img = frames.dets[seq], frames.images[seq]
             if i in select_at:
                 x, y = select_at[i]
                 replay_est = tracker.select_point(dets, x, y, image_bgr=img)
             else:
                 replay_est = tracker.update(dets, image_bgr=img)
-            open_row = {"seq": frame.seq, "t": frame.t_s, "truth": _box(truth), "image": ev["file"]}
+            open_row = {"seq": seq, "t": dets.t_s, "op": "update", "truth": frames.truth[seq], "image": frames.files[seq]}
     close_row()
-    return {"rows": rows, "replayed": len(rows), "missing_images": missing, "perception_s": t_perc,
-            "det_events": sum(1 for e in events if e.get("k") == "det"),
-            "image_events": sum(1 for e in events if e.get("k") == "det" and e.get("file")),
-            "last_event_t": max((float(e["t"]) for e in events if isinstance(e.get("t"), (int, float))), default=None),
-            "selections": len(select_at), "releases": len(release_at), "torn_lines": rec.torn_lines,
-            "closed": bool(rec.manifest.get("closed")), "profile": profile.name,
-            "perception": getattr(perception, "name", type(perception).__name__)}
+    return _summary(rec, events, rows, frames, profile, perception, mode="events",
+                    selections=len(select_at), releases=len(release_at))
 
 
 def score(result: dict[str, Any]) -> dict[str, Any]:
