@@ -1,0 +1,179 @@
+"""report.json of a simulated flight: pure functions of the three logs.
+
+Inputs: the mock PX4 log (modes, setpoints: :mod:`companion.sim.mock_px4`), the peer's ground truth
+(:mod:`companion.sim.peer`) and the app-side records of the runner (:class:`FlightRecord`).
+The flight window is [first OFFBOARD engagement, stop]: ``duration_s`` counts from there and every
+fraction below is over that window (``time_to_offboard_s`` says how long start-up took).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class FlightRecord:
+    """What the runner's observer saw in the app (times: time.monotonic())."""
+
+    processed: list = field(default_factory=list)  # (t_s, seq, truth_box or None, n_detections)
+    estimates: list = field(default_factory=list)  # (t_s, state, box (4,), frame_seq)
+    commands: list = field(default_factory=list)  # (sent_t_s, thrust_01, roll, pitch, yaw)
+    states: list = field(default_factory=list)  # (t_s, old, new, reason)
+    prompt_t_s: float | None = None
+    engaged_t_s: float | None = None
+    end_t_s: float | None = None
+    frames_dropped: int = 0
+
+
+def read_jsonl(path) -> list[dict]:
+    out = []
+    p = Path(path)
+    if not p.exists():
+        return out
+    for line in p.read_text(encoding="utf-8").splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            pass  # a line cut by a kill
+    return out
+
+
+def iou(a, b) -> float:
+    ax, ay, aw, ah = a
+    bx, by, bw, bh = b
+    ix = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
+    iy = max(0.0, min(ay + ah, by + bh) - max(ay, by))
+    inter = ix * iy
+    u = aw * ah + bw * bh - inter
+    return float(inter / u) if u > 0 else 0.0
+
+
+def git_commit(repo: Path | None = None) -> str:
+    repo = repo or Path(__file__).resolve().parents[2]
+    try:
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=5)
+        sha = r.stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo,
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return (sha + ("-dirty" if dirty else "")) if sha else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def offboard_fraction(modes: list[dict], start_mode: str, t0: float, t1: float) -> float:
+    """Share of [t0, t1] spent in OFFBOARD, from the mock's mode transitions."""
+    if t1 <= t0:
+        return 0.0
+    mode, t_prev, on = start_mode, t0, 0.0
+    for m in sorted(modes, key=lambda r: r["t_s"]):
+        t = m["t_s"]
+        if t <= t0:
+            mode = m["to"]
+            continue
+        if t >= t1:
+            break
+        if mode == "OFFBOARD":
+            on += t - t_prev
+        mode, t_prev = m["to"], t
+    if mode == "OFFBOARD":
+        on += t1 - t_prev
+    return on / (t1 - t0)
+
+
+def build_report(*, scenario: str, profile: str, seed: int, px4_log, truth_log, rec: FlightRecord,
+                 camera_wh: tuple[int, int], principal_px: tuple[float, float], perception: str,
+                 wall_time_s: float, app_end_state: str, extra: dict | None = None) -> dict:
+    px4 = read_jsonl(px4_log)
+    truth = read_jsonl(truth_log)
+    t0 = rec.engaged_t_s
+    t1 = rec.end_t_s or (truth[-1]["t_s"] if truth else 0.0)
+    engaged = t0 is not None
+    if not engaged:
+        t0 = rec.prompt_t_s or (truth[0]["t_s"] if truth else 0.0)
+    inwin = (lambda t: t0 <= t <= t1)
+    modes = [r for r in px4 if r.get("kind") == "mode"]
+    start = next((r for r in px4 if r.get("kind") == "start"), {"mode": "POSCTL"})
+    sps = np.array([r["t_s"] for r in px4 if r.get("kind") == "setpoint" and inwin(r["t_s"])])
+    gaps = np.diff(sps) if len(sps) > 1 else np.array([])
+    states = [r for r in truth if r.get("kind") == "truth" and inwin(r["t_s"])]
+    frames = [r for r in truth if r.get("kind") == "frame"]
+    wframes = [r for r in frames if inwin(r["t_s"])]
+    pos = np.array([r["pos"] for r in states]) if states else np.zeros((0, 3))
+    tgt = np.array([r["target_pos"] for r in states]) if states else np.zeros((0, 3))
+    dist = np.linalg.norm(pos - tgt, axis=1) if len(pos) else np.array([math.nan])
+    vel = np.array([r["vel"] for r in states]) if states else np.zeros((1, 3))
+    crashed = any(r["crashed"] for r in truth if r.get("kind") == "truth")
+    hits = sorted({r["collision"] for r in truth if r.get("kind") == "truth" and r.get("collision")})
+    in_view = [r["truth"] is not None for r in wframes]
+    cx, cy = principal_px
+    err = [math.hypot(r["truth"][0] + r["truth"][2] / 2 - cx, r["truth"][1] + r["truth"][3] / 2 - cy)
+           for r in wframes if r["truth"] is not None]
+    # tracked boxes: the estimate that followed each processed frame
+    est_by_seq: dict[int, tuple] = {}
+    for e in rec.estimates:
+        est_by_seq.setdefault(e[3], e)
+    ious, tracked = [], []
+    for (t, seq, tb, _n) in rec.processed:
+        if tb is None or not inwin(t):
+            continue
+        e = est_by_seq.get(seq)
+        v = iou(e[2], tb) if e is not None and e[1] in ("tracking", "coasting") else 0.0
+        ious.append(v)
+        tracked.append(v > 0.0)
+    last_mode = modes[-1]["to"] if modes else start.get("mode", "?")
+    stats = [r for r in truth if r.get("kind") == "render_stats"]
+    rep = {
+        "scenario": scenario, "profile": profile, "seed": int(seed), "perception": perception,
+        "duration_s": round(float(t1 - t0), 3) if engaged else 0.0,
+        "engaged": engaged,
+        "time_to_offboard_s": round(float(t0 - rec.prompt_t_s), 3) if engaged and rec.prompt_t_s else None,
+        "offboard_time_fraction": round(offboard_fraction(modes, start.get("mode", "POSCTL"), t0, t1), 4) if engaged else 0.0,
+        "setpoint_rate_hz_median": round(float(1.0 / np.median(gaps)), 2) if len(gaps) else 0.0,
+        "setpoint_gap_ms_max": round(float(gaps.max() * 1000.0), 2) if len(gaps) else None,
+        "target_in_view_fraction": round(float(np.mean(in_view)), 4) if in_view else 0.0,
+        "tracked_fraction": round(float(np.mean(tracked)), 4) if tracked else 0.0,
+        "mean_iou": round(float(np.mean(ious)), 4) if ious else 0.0,
+        "image_error_px_median": round(float(np.median(err)), 2) if err else None,
+        "distance_m_initial": round(float(dist[0]), 3) if len(dist) else None,
+        "distance_m_final": round(float(dist[-1]), 3) if len(dist) else None,
+        "distance_m_min": round(float(np.nanmin(dist)), 3) if len(dist) else None,
+        "speed_mps_max": round(float(np.linalg.norm(vel, axis=1).max()), 3),
+        "target_speed_mps_max": round(max((r["target_speed"] for r in states), default=0.0), 3),
+        "collided": bool(crashed or hits), "collisions": hits, "crashed": bool(crashed),
+        "end_state": {"app": app_end_state, "px4_mode": last_mode},
+        "frames_rendered": len(frames), "frames_rendered_in_flight": len(wframes),
+        "frames_processed": len(rec.processed), "frames_dropped": int(rec.frames_dropped),
+        "render_ms_mean": stats[-1]["render_ms_mean"] if stats else None,
+        "render_late_ticks": stats[-1]["late"] if stats else None,
+        "camera_wh_px": list(camera_wh), "wall_time_s": round(float(wall_time_s), 2),
+        "git_commit": git_commit(),
+    }
+    if extra:
+        rep.update(extra)
+    return rep
+
+
+def series(truth_log, rec: FlightRecord, principal_px) -> dict:
+    """Time series for the plots (t relative to the engagement, or the first sample)."""
+    truth = read_jsonl(truth_log)
+    st = [r for r in truth if r.get("kind") == "truth"]
+    fr = [r for r in truth if r.get("kind") == "frame"]
+    t0 = rec.engaged_t_s or (st[0]["t_s"] if st else 0.0)
+    cx, cy = principal_px
+    return {
+        "t": np.array([r["t_s"] - t0 for r in st]),
+        "pos": np.array([r["pos"] for r in st]).reshape(-1, 3),
+        "target": np.array([r["target_pos"] for r in st]).reshape(-1, 3),
+        "mode": [r["mode"] for r in st],
+        "tf": np.array([r["t_s"] - t0 for r in fr if r["truth"] is not None]),
+        "ex": np.array([r["truth"][0] + r["truth"][2] / 2 - cx for r in fr if r["truth"] is not None]),
+        "ey": np.array([r["truth"][1] + r["truth"][3] / 2 - cy for r in fr if r["truth"] is not None]),
+        "tc": np.array([c[0] - t0 for c in rec.commands]),
+        "cmd": np.array([c[1:] for c in rec.commands]).reshape(-1, 4),
+    }
