@@ -157,8 +157,8 @@ def _build_app(profile, inbox, observers):
     if build_app is not None:
         try:
             return build_app(profile, inbox=inbox, observers=observers, handle_signals=False)
-        except TypeError:
-            return build_app(profile, inbox=inbox, observers=observers)
+        except ImportError:  # a stage it needs (companion.io.camera) is not there yet
+            pass
     from companion.app import App
     from companion.control.visual_controller import VisualController
     from companion.frames import PinholeCamera
