@@ -271,13 +271,14 @@ class App:
             if age <= max_age:
                 continue
             reason = f"watchdog: no fresh command for {age * 1e3:.0f} ms (limit {max_age * 1e3:.0f} ms)"
-            if self._engaged:
-                res = link.emergency_stop()  # disables sending first, then offboard stop -> HOLD
-                reason += f"; offboard stop -> HOLD: {res.reason}"
-            else:
-                link.disable_commanding()
-            log.error("%s", reason)
+            link.disable_commanding()
+            # tell the loop BEFORE the (blocking) stop, so it never mistakes our own HOLD for a pilot
             self._watchdog_reason = reason
+            if self._engaged:
+                res = link.emergency_stop()  # sending is already off; offboard stop -> HOLD
+                log.error("%s; offboard stop -> HOLD: %s", reason, res.reason)
+            else:
+                log.error("%s (not in OFFBOARD: sending stopped)", reason)
 
     def _perception_worker(self) -> None:
         cam, per, trk = self.camera, self.perception, self.tracker
@@ -341,9 +342,10 @@ class App:
         if self._watchdog_reason is not None:
             reason, self._watchdog_reason = self._watchdog_reason, None
             self.counters.watchdog_trips += 1
-            self._engaged = False  # the watchdog already requested HOLD
-            self._begin_handback(reason, request_hold=False)
-            return
+            if self.state in COMMANDING:
+                self._engaged = False  # the watchdog thread requested HOLD itself
+                self._begin_handback(reason, request_hold=False)
+                return
         st = self.state
         if st in (S.HANDING_BACK, S.DONE, S.CONNECTING):
             return
