@@ -182,3 +182,22 @@ class YoloV8Seg(nn.Module):
 
 
 OUTPUT_NAMES = ("pred", "protos", "f4", "f8", "f16", "f32")
+
+
+def calibrate_batchnorm(net: YoloV8Seg, x: torch.Tensor) -> YoloV8Seg:
+    """Set every BatchNorm's running statistics to those of ``x``'s activations (eval mode after).
+
+    For random-weight networks in tests and exports: with the default statistics (mean 0, var 1)
+    activations shrink by orders of magnitude per layer, which would make output comparisons
+    meaningless; calibrated, every layer's output has about unit scale, as in a trained network.
+    """
+    bns = [m for m in net.modules() if isinstance(m, nn.BatchNorm2d)]
+    saved = [m.momentum for m in bns]
+    for m in bns:
+        m.momentum = 1.0
+    net.train()
+    with torch.no_grad():
+        net(x)
+    for m, mom in zip(bns, saved):
+        m.momentum = mom
+    return net.eval()
