@@ -1,0 +1,112 @@
+"""Profiles: the shipped ones validate; bad ones give exit 2 and `FILE: dotted.path: reason`."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from companion.cli import main
+from companion.config import ProfileError, load_profile, profile_to_toml
+from px4mock import REPO
+
+
+def test_shipped_profiles_validate_and_hold_the_papers_values(capsys):
+    assert main(["profile", "validate", "indoor", "outdoor"]) == 0
+    ind, out = load_profile("indoor"), load_profile("outdoor")
+    t = ind.tracker
+    assert (t.lambda_iou, t.lambda_ekf, t.lambda_map, t.memory_alpha) == (3.0, 3.0, 4.0, 0.9)
+    assert t.ekf.q_diag == [0.01, 0.01, 0.01, 0.01, 0.1, 0.1] and t.ekf.r_diag == [0.5] * 4
+    c = ind.controller
+    assert (c.beta, c.mass_kg, c.pitch_accel_mps2, out.controller.pitch_accel_mps2) == (0.15, 1.3, 0.5, 5.0)
+    assert (c.kp_phi, c.kd_phi, c.kp_tau, c.kd_tau, c.kp_psi, c.kd_psi) == (0.05, 0.001, 0.08, 0.00025, 0.095, 0.0004)
+    assert (ind.camera.width_px, ind.camera.height_px, ind.camera.rate_hz, c.rate_hz) == (960, 544, 60.0, 100.0)
+    assert out.tracker == ind.tracker  # outdoor extends indoor
+    assert out.name == "outdoor" and out.controller.tilt_max_deg > c.tilt_max_deg
+
+
+def test_show_round_trips(tmp_path, capsys):
+    assert main(["profile", "show", "outdoor"]) == 0
+    text = capsys.readouterr().out
+    f = tmp_path / "resolved.toml"
+    f.write_text("\n".join(line for line in text.splitlines() if not line.startswith("#")))
+    assert load_profile(f).model_dump() == load_profile("outdoor").model_dump()
+    assert profile_to_toml(load_profile(f)) == profile_to_toml(load_profile("outdoor"))
+
+
+BAD = {
+    "wrong_type": ('[controller]\nmass_kg = "heavy"\n', "controller.mass_kg"),
+    "out_of_range_gain": ("[controller]\nkp_phi = -0.1\n", "controller.kp_phi"),
+    "alpha_above_one": ("[tracker]\nmemory_alpha = 1.5\n", "tracker.memory_alpha"),
+    "beta_below_zero": ("[controller]\nbeta = -0.2\n", "controller.beta"),
+    "hover_thrust_one": ("[controller]\nhover_thrust_01 = 1.0\n", "controller.hover_thrust_01"),
+    "thrust_order": ("[controller]\nthrust_min_01 = 0.6\nhover_thrust_01 = 0.5\n", "controller"),
+    "unknown_key": ("[controller]\nkp_phii = 0.05\n", "controller.kp_phii: unknown key"),
+    "unknown_section": ("[controler]\nmass_kg = 1.0\n", "controler: unknown key"),
+    "nested_unknown": ("[tracker.ekf]\nq_diagonal = [1, 2]\n", "tracker.ekf.q_diagonal: unknown key"),
+    "list_length": ("[tracker.ekf]\nr_diag = [0.5, 0.5]\n", "tracker.ekf.r_diag"),
+    "bad_url": ('[link]\nconnect_url = "http://px4"\n', "link"),
+    "bad_enum": ('[perception]\nbackend = "yolo"\n', "perception.backend"),
+    "bad_toml": ("[controller\nmass_kg = 1\n", "<toml>: TOML syntax error"),
+    "extends_missing": ('extends = "nope_not_here"\n', "extends: profile file not found"),
+    "extends_not_string": ("extends = 3\n", "extends: must be a profile name"),
+    "negative_rate": ("[camera]\nrate_hz = 0\n", "camera.rate_hz"),
+    "principal_point": ("[camera]\ncx_px = 5000\n", "camera"),
+    "token_off_loopback": ('[prompt]\nhost = "0.0.0.0"\n', "prompt"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD))
+def test_bad_profile_exit_2_names_the_field(tmp_path, capsys, name):
+    body, expect = BAD[name]
+    f = tmp_path / f"{name}.toml"
+    f.write_text('extends = "indoor"\n' + body if not body.startswith(("extends", "[controller\n")) else body)
+    assert main(["profile", "validate", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert f"{f}: " in err and expect in err, err
+
+
+def test_missing_file_and_cycle(tmp_path, capsys):
+    missing = tmp_path / "absent.toml"
+    assert main(["profile", "validate", str(missing)]) == 2
+    assert f"{missing}: <file>: profile file not found" in capsys.readouterr().err
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.write_text('extends = "b.toml"\n')
+    b.write_text('extends = "a.toml"\n')
+    assert main(["profile", "validate", str(a)]) == 2
+    err = capsys.readouterr().err
+    assert "extends: extends cycle" in err and str(a) in err
+    c = tmp_path / "self.toml"
+    c.write_text('extends = "self.toml"\n')
+    with pytest.raises(ProfileError) as e:
+        load_profile(c)
+    assert e.value.errors[0][0] == "extends"
+
+
+def test_one_bad_among_good_and_every_error_listed(tmp_path, capsys):
+    f = tmp_path / "two.toml"
+    f.write_text('extends = "indoor"\n[controller]\nkp_phi = -1\nbeta = 2\n')
+    assert main(["profile", "validate", "indoor", str(f), "outdoor"]) == 2
+    cap = capsys.readouterr()
+    assert "indoor: ok" in cap.out and "outdoor: ok" in cap.out
+    assert "controller.kp_phi" in cap.err and "controller.beta" in cap.err
+
+
+def test_overrides_validate():
+    p = load_profile("indoor")
+    assert p.with_overrides({"link.connect_url": "udpin://127.0.0.1:1"}).link.connect_url == "udpin://127.0.0.1:1"
+    with pytest.raises(ProfileError) as e:
+        p.with_overrides({"safety.command_max_age_s": -1})
+    assert e.value.errors[0][0] == "safety.command_max_age_s"
+
+
+def test_cli_subprocess_exit_codes(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text('extends = "indoor"\n[safety]\ncommand_max_age_s = "soon"\n')
+    r = subprocess.run([sys.executable, "-m", "companion", "profile", "validate", str(f)], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and f"{f}: safety.command_max_age_s:" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([sys.executable, "-m", "companion", "profile", "validate", "indoor", "outdoor"], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
