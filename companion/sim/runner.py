@@ -231,7 +231,8 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
                     echo(f"  prompt rejected: {e}")
             if rec.engaged_t_s is not None and stop_at is None:
                 stop_at = rec.engaged_t_s + duration_s
-            if stop_at is not None and now >= stop_at:
+            if stop_at is not None and now >= stop_at and rec.end_t_s is None:
+                rec.end_t_s = now  # the flight window ends here, before the hand-back
                 app.request_stop("simulated flight complete")
             if stop_at is None and now - t_wall0 > engage_timeout_s:
                 app.request_stop(f"no OFFBOARD within {engage_timeout_s:g} s")
@@ -243,7 +244,8 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
                 echo(f"  {tt} {snap.flight_state:<18} track {snap.track_state:<8} mode {snap.flight_mode:<9} "
                      f"frames {len(rec.processed):5d} (target in view {n_in}/{min(30, len(rec.processed))} of the last) "
                      f"setpoints {snap.counters.get('setpoints_sent', 0)}")
-        rec.end_t_s = time.monotonic()
+        if rec.end_t_s is None:
+            rec.end_t_s = time.monotonic()
         result["app_end_state"] = f"{app.state.value}: {app.last_reason}"
         try:
             rec.frames_dropped = int(getattr(app.camera, "dropped", 0))
