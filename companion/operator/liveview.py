@@ -44,8 +44,9 @@ def annotate(image_bgr: np.ndarray, detections: Detections | None, estimate: Tar
             cv2.putText(img, estimate.state.value, (int(x), max(12, int(y) - 6)),
                         cv2.FONT_HERSHEY_SIMPLEX, 0.5, RED, 1, cv2.LINE_AA)
     if status:
-        cv2.putText(img, status, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(img, status, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, WHITE, 1, cv2.LINE_AA)
+        (tw, th), _ = cv2.getTextSize(status, cv2.FONT_HERSHEY_SIMPLEX, 0.55, 1)
+        cv2.rectangle(img, (0, 0), (tw + 16, th + 14), (0, 0, 0), -1)
+        cv2.putText(img, status, (8, th + 6), cv2.FONT_HERSHEY_SIMPLEX, 0.55, WHITE, 1, cv2.LINE_AA)
     return img
 
 
@@ -200,6 +201,12 @@ class LiveView:
             await self._new.wait()
         return self._jpeg, self._jpeg_seq
 
+    def _detection_boxes(self, n: int) -> list[list[float]]:
+        d = self._dets
+        if d is None or not len(d):
+            return []
+        return [[round(float(v), 1) for v in b] for b in np.asarray(d.boxes_xywh_px, float)[:n] if np.all(np.isfinite(b))]
+
     def latest_jpeg(self) -> bytes | None:
         return self._jpeg
 
@@ -210,6 +217,7 @@ class LiveView:
             "flight_reason": self.flight_reason,
             "track_state": est.state.value if est is not None else "idle",
             "target_box_xywh_px": [float(v) for v in est.box_xywh_px] if est is not None and est.state != TrackState.IDLE else None,
+            "detections_xywh_px": self._detection_boxes(50),
             "frames_seen": self.frames_seen,
             "frame_wh_px": list(self.frame_size_wh()) if self.frame_size_wh() else None,
             "viewers": self._viewers,

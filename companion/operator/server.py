@@ -11,7 +11,9 @@ JSON API (every answer is JSON ``{"ok": true, ...}`` or ``{"ok": false, "error":
                        {"box": [x, y, w, h]}           or a box (x_left, y_top, width, height), inside the frame
                        -> 202 {"ok": true, "accepted": {"kind": "point", "x": .., "y": ..}}
     POST /api/release  (empty body or {})              end tracking, hand back to PX4 (HOLD)  -> 202
-    GET  /api/status   -> 200 {"ok": true, "status": {flight_state, track_state, offboard, armed, link_ok, ...}}
+    GET  /api/status   -> 200 {"ok": true, "status": {flight_state, track_state, offboard_active, armed,
+                       link_ok, flight_mode, target_box_xywh_px, detections_xywh_px (first 50), frame_wh_px,
+                       counters, server, ...}}
     GET  /stream.mjpg  multipart/x-mixed-replace JPEG stream (white: detections, red: target)
     GET  /             the live view page (static/index.html)
 
