@@ -79,6 +79,10 @@ class Renderer:
         self._far_ppm = g.ppm / 8.0
         self._ground_far = _tile3(far_small)
         self._far_tile_m = far_small.shape[1] / self._far_ppm
+        self._sky_img = np.empty((self.H, self.W, 3), np.uint8)
+        self._sky_img[:] = world.sky_bgr
+        self._fog_img = np.empty((self.H, self.W, 3), np.uint8)
+        self._fog_img[:] = world.fog_bgr
         rng = np.random.default_rng(seed + 7919)
         self._noise = []
         if noise_std > 0:
@@ -135,7 +139,23 @@ class Renderer:
         # texture pixel (s, t, 1) -> world origin + s/ppm e1 + t/ppm e2 -> image
         Hm = self.K @ R_n2c @ np.stack([f.e1 / f.ppm, f.e2 / f.ppm, f.origin - c], axis=1)
         tex = self._texture(f.texture, f.shade)
-        self._warp_into(img, tex, Hm, uv, cv2.BORDER_WRAP if f.tile else cv2.BORDER_REPLICATE)
+        border = cv2.BORDER_REPLICATE
+        if f.tile:
+            # repeat the texture over the face once (cached) instead of cv2's slower BORDER_WRAP
+            rel = f.vertices - f.origin
+            s_px, t_px = rel @ f.e1 * f.ppm, rel @ f.e2 * f.ppm
+            h, w = tex.shape[:2]
+            if s_px.min() > -1 and t_px.min() > -1 and s_px.max() < 64 * w and t_px.max() < 64 * h:
+                ks, kt = int(s_px.max() // w) + 1, int(t_px.max() // h) + 1
+                key = (f.texture, round(f.shade, 2), ks, kt)
+                big = self._shaded.get(key)
+                if big is None:
+                    big = np.tile(tex, (kt, ks, 1)) if (ks, kt) != (1, 1) else tex
+                    self._shaded[key] = big
+                tex = big
+            else:
+                border = cv2.BORDER_WRAP
+        self._warp_into(img, tex, Hm, uv, border)
 
     def _image_rect(self):
         W, H = self.W, self.H
@@ -165,7 +185,7 @@ class Renderer:
             S = np.array([[ppm, 0.0, -ppm * ref[0]], [0.0, ppm, -ppm * ref[1]], [0.0, 0.0, 1.0]])
             H_tex_to_img = np.linalg.inv(S @ M_img_to_ground)
             self._warp_into(img, tex, H_tex_to_img, poly, cv2.BORDER_REPLICATE)
-        # fog towards the horizon (only where it is thicker than 2 %)
+        # fog towards the horizon: alpha from the ray's downward component, on a coarse grid
         w = self.world
         if w.fog_end_m > w.fog_start_m:
             dz_fog = h / w.fog_start_m
@@ -175,14 +195,18 @@ class Renderer:
                 x0, y0 = max(0, int(poly[:, 0].min())), max(0, int(poly[:, 1].min()))
                 x1, y1 = min(self.W, int(poly[:, 0].max()) + 1), min(self.H, int(poly[:, 1].max()) + 1)
                 if x1 > x0 and y1 > y0:
-                    uu, vv = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
-                    dz = r[0] * uu + r[1] * vv + r[2]
-                    dist = np.where(dz > 1e-6, h / np.maximum(dz, 1e-6), 1e9)
-                    a = np.clip((dist - w.fog_start_m) / (w.fog_end_m - w.fog_start_m), 0, 1)[..., None]
-                    a = np.where(dz[..., None] > 1e-6, a, 0.0).astype(np.float32)
-                    roi = img[y0:y1, x0:x1].astype(np.float32)
-                    roi += a * (np.asarray(w.fog_bgr, np.float32) - roi)
-                    img[y0:y1, x0:x1] = roi.astype(np.uint8)
+                    st = 4
+                    uu = np.arange(x0, x1 + st, st, dtype=np.float32)
+                    vv = np.arange(y0, y1 + st, st, dtype=np.float32)
+                    dz = r[0] * uu[None, :] + r[1] * vv[:, None] + r[2]
+                    dist = h / np.maximum(dz, 1e-6)
+                    a = np.clip((dist - w.fog_start_m) / (w.fog_end_m - w.fog_start_m), 0, 1).astype(np.float32)
+                    a[dz <= 1e-6] = 0.0
+                    a = cv2.resize(a, ((len(uu) - 1) * st + 1, (len(vv) - 1) * st + 1), interpolation=cv2.INTER_LINEAR)
+                    a = np.ascontiguousarray(a[: y1 - y0, : x1 - x0])
+                    roi = img[y0:y1, x0:x1]
+                    fog = self._fog_img[y0:y1, x0:x1]
+                    img[y0:y1, x0:x1] = cv2.blendLinear(fog, roi, a, 1.0 - a)
 
     # ------------------------------------------------------------------ truth
     def target_truth(self, t: float, cam_pos_ned, R_frd_to_ned):
@@ -231,8 +255,7 @@ class Renderer:
     def render(self, t: float, cam_pos_ned, R_frd_to_ned, omega_frd_radps=None, seq: int = 0) -> RenderResult:
         c, R_c2n, R_n2c = self._pose(cam_pos_ned, R_frd_to_ned)
         w = self.world
-        img = np.empty((self.H, self.W, 3), np.uint8)
-        img[:] = w.sky_bgr
+        img = self._sky_img.copy()
         self._draw_ground(img, c, R_c2n)
         for f in w.static_faces:
             self._draw_face(img, f, c, R_n2c)

@@ -105,7 +105,7 @@ class RotorpyVehicle:
                  position_ned_m=(0.0, 0.0, -1.7), yaw_rad: float = 0.0, rate_tau_s: float = 0.02,
                  gyro_noise_radps: float = 0.0, accel_noise_mps2: float = 0.0, attitude_noise_rad: float = 0.0,
                  crash_speed_mps: float = 1.0, crash_tilt_deg: float = 60.0, seed: int = 0,
-                 integrator: str = "RK23"):
+                 integrator: str = "rk2"):
         from rotorpy.vehicles.multirotor import Multirotor
 
         self.mass_kg = float(mass_kg)
@@ -130,8 +130,10 @@ class RotorpyVehicle:
             "wind": np.zeros(3),
             "rotor_speeds": np.full(4, w_hover),
         }
+        self._integrator = integrator
         self._mr = Multirotor(params, initial_state=self._rp_state, control_abstraction="cmd_ctbr",
-                              aero=True, enable_ground=False, integrator_kwargs={"method": integrator})
+                              aero=True, enable_ground=False,
+                              integrator_kwargs={"method": integrator if integrator not in ("rk4", "rk2") else "RK23"})
         self._t = 0.0
         self._specific_force_frd = np.array([0.0, 0.0, -g])
         self._on_ground = False
@@ -150,6 +152,31 @@ class RotorpyVehicle:
     def _q_frd_ned(q_flu_enu_xyzw: np.ndarray) -> np.ndarray:
         R = M_ENU_NED @ quat_to_rot(quat_wxyz_from_xyzw(q_flu_enu_xyzw)) @ M_FLU_FRD
         return rot_to_quat(R)
+
+    def _integrate(self, s: dict, control: dict, dt_s: float) -> dict:
+        """One step of rotorpy's dynamics: its own ``Multirotor.step`` (scipy solve_ivp: "RK23",
+        "RK45"), or a fixed RK4 / RK2 step on the same ``_s_dot_fn`` with the same clipped rotor
+        commands (cheaper: solve_ivp's set-up dominates at dt = 5 ms)."""
+        mr = self._mr
+        if self._integrator not in ("rk4", "rk2"):
+            return mr.step(s, control, dt_s)
+        from rotorpy.vehicles.multirotor import Multirotor
+
+        cmd = np.clip(mr.get_cmd_motor_speeds(s, control), mr.rotor_speed_min, mr.rotor_speed_max)
+        x = Multirotor._pack_state(s)
+        f = mr._s_dot_fn
+        k1 = f(0.0, x, cmd)
+        if self._integrator == "rk2":  # midpoint: stable for the 5 ms motor lag at dt <= 10 ms
+            x1 = x + dt_s * f(0.0, x + 0.5 * dt_s * k1, cmd)
+        else:
+            k2 = f(0.0, x + 0.5 * dt_s * k1, cmd)
+            k3 = f(0.0, x + 0.5 * dt_s * k2, cmd)
+            k4 = f(0.0, x + dt_s * k3, cmd)
+            x1 = x + dt_s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out = Multirotor._unpack_state(x1)
+        out["q"] = out["q"] / np.linalg.norm(out["q"])
+        out["rotor_speeds"] = np.clip(out["rotor_speeds"], mr.rotor_speed_min, mr.rotor_speed_max)
+        return out
 
     # ------------------------------------------------------------------ protocol
     def state(self) -> VehicleState:
@@ -210,7 +237,7 @@ class RotorpyVehicle:
         self.last_rate_sp_frd = rate_sp
         self.last_thrust_n = thrust / self.hover_thrust_01 * self.mass_kg * self._g
         control = {"cmd_thrust": self.last_thrust_n, "cmd_w": M_FLU_FRD @ rate_sp}
-        s = self._mr.step(s, control, dt_s)
+        s = self._integrate(s, control, dt_s)
         self._t += dt_s
         # Ground plane z_enu = 0.
         if s["x"][2] <= 0.0:

@@ -33,8 +33,9 @@ class Face:
     def normal(self) -> np.ndarray:
         """Outward normal: textures are laid upright as seen from outside (e1 = the viewer's
         right, e2 = down), so outward = e2 x e1."""
-        n = np.cross(self.e2, self.e1)
-        return n / np.linalg.norm(n)
+        a, b = self.e2, self.e1
+        n = np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+        return n / math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
 
     def transformed(self, R: np.ndarray, p: np.ndarray) -> "Face":
         return Face(self.vertices @ R.T + p, self.texture, R @ self.origin + p, R @ self.e1, R @ self.e2,
