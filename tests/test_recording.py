@@ -170,3 +170,49 @@ def test_bad_recordings(tmp_path):
     r = subprocess.run([sys.executable, "-m", "companion", "replay", str(tmp_path / "nope")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "manifest" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["app-sigterm", "app-crash-sigkill"])
+def test_real_app_in_the_simulator_recorded_killed_and_replayed(tmp_path, sig):
+    """The real App (MAVSDK, simulator peer, oracle perception, Tracker, VisualController) with
+    attach_operator(--record): prompt over the API, fly OFFBOARD, kill it mid-flight, replay."""
+    from companion.operator.client import call
+    from operator_harness import Flight, free_port, write_profile
+
+    prof = write_profile(tmp_path / "p.toml", free_port(), record={"image_format": "jpg", "fsync_interval_s": 0.2})
+    rec_dir = tmp_path / "rec"
+    with Flight(tmp_path, prof, record_dir=rec_dir) as f:
+        st = f.wait(lambda: (s := f.status()) and s["flight_state"] == "WAITING_FOR_TARGET"
+                    and s["detections_xywh_px"] and s, 90, "detections")
+        b = st["detections_xywh_px"][0]
+        code, j = call(f.url, "/api/prompt", {"x": b[0] + b[2] / 2, "y": b[1] + b[3] / 2})
+        assert code == 202, j
+        f.wait(lambda: f.status()["flight_state"] in ("OFFBOARD_TRACKING", "COASTING"), 30, "OFFBOARD")
+        time.sleep(2.0)  # mid-flight
+        kill_t = time.monotonic()
+        rc = f.stop_app(sig)
+        if sig == signal.SIGTERM:
+            assert rc == 0
+            f.wait(lambda: f.mock_state()["mode"] == "HOLD", 10, "HOLD after SIGTERM")
+    rec = load_recording(rec_dir)
+    assert rec.manifest["closed"] is (sig == signal.SIGTERM)
+    states = [e["new"] for e in rec.events if e["k"] == "state"]
+    assert "OFFBOARD_TRACKING" in states
+    if sig == signal.SIGTERM:
+        assert states[-1] == "DONE"  # recorded to the very end of the shutdown
+    last_t = max(e["t"] for e in rec.events if isinstance(e.get("t"), float))
+    assert last_t > kill_t - 0.5  # a crash loses at most the last fraction of a second
+    res = replay_recording(rec)
+    assert res["mode"] == "calls" and res["skipped_calls"] == 0 and res["missing_images"] == 0
+    assert res["selections"] == 1 and res["replayed"] >= 20
+    # Every tracker call of the live run was re-issued; every box reproduced.
+    live_updates = [e for e in rec.events if e["k"] == "trk" and e["op"] in ("update", "select_point")]
+    assert res["replayed"] == len(live_updates)
+    for r in res["rows"]:
+        assert r["replay_state"] == r["live_state"], r
+        np.testing.assert_allclose(r["replay_box"], r["live_box"], atol=1e-6)
+    assert res["predicts"] > 100 and res["predict_max_abs_px"] < 1e-6
+    m = score(res)
+    assert m["agreement"]["state_agreement"] == 1.0 and m["replay_vs_truth"]["frames"] == res["replayed"]
