@@ -98,7 +98,14 @@ def test_replay_cli_writes_metrics_csv_and_video(tmp_path):
     m = json.loads((out / "replay.json").read_text())
     for key in ("replay_vs_live", "replay_vs_truth", "live_vs_truth"):
         assert 0.0 <= m[key]["success_auc"] <= 1.0 and len(m[key]["success_curve"]) == 21
-    assert (out / "replay.mp4").stat().st_size > 1000
+    # The same files as `companion eval`, once with the live boxes and once with the truth as annotation.
+    for sub, trackers in (("vs_live", {"replay"}), ("vs_truth", {"replay", "live"})):
+        em = json.loads((out / sub / "metrics.json").read_text())
+        assert set(em["mean"]) == trackers and set(em["sequences"]) == {"rec"}
+        assert em["sequences"]["rec"]["replay"]["frames"] == 25
+        for f in ("summary.md", "success.png", "precision.png", "render/rec.mp4"):
+            assert (out / sub / f).stat().st_size > 500, f
+    assert json.loads((out / "vs_live" / "metrics.json").read_text())["mean"]["replay"]["mean_iou"] > 0.999
     lines = (out / "boxes.csv").read_text().splitlines()
     assert lines[0].startswith("seq,t_s,live_state") and len(lines) == 26
     # Replay with another profile (here: another oracle noise) still runs and scores.

@@ -1,7 +1,9 @@
 """`companion replay DIR [--profile P] [--out OUT] [--render]`: re-run perception + tracking on a recording.
 
-Writes OUT/replay.json (the metrics of `companion eval`: replay vs the live tracker's boxes, and vs
-the simulator's truth when recorded), OUT/boxes.csv and, with --render, OUT/replay.mp4.
+Writes what `companion eval` writes (metrics.json, summary.md, success.png, precision.png and, with
+--render, render/NAME.mp4) in OUT/vs_live/ (the live tracker's boxes as the annotation) and, when the
+recording has the simulator's truth, OUT/vs_truth/ (replay and live against it); plus
+OUT/replay.json (agreement with the live run, counts) and OUT/boxes.csv (every frame's boxes).
 OUT defaults to DIR/replay.  Exit 0 when something was replayed, 2 on a bad recording or profile.
 """
 
@@ -17,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("dir", metavar="DIR", help="a recording directory (with manifest.json)")
     p.add_argument("--profile", default=None, help="replay with this profile (default: the recording's own)")
     p.add_argument("--out", default=None, help="output folder (default DIR/replay)")
-    p.add_argument("--render", action="store_true", help="also write an annotated video (replay.mp4)")
+    p.add_argument("--render", action="store_true", help="also write the annotated videos (render/NAME.mp4, as companion eval)")
     p.set_defaults(func=main)
 
 

@@ -20,8 +20,9 @@ With the recording's own profile the mask box of the masked re-feed is the one t
 Per replayed frame the box compared is the result of that frame's update / select ("calls"), or
 the estimate just before the next frame's detections arrive, live (its last ``est`` event) and
 replayed alike ("events").  Metrics are
-``companion.eval.metrics.sequence_metrics``: replay vs the live tracker's boxes, and, when the
-recording has the simulator's truth boxes, replay vs truth and live vs truth.  A recording cut by
+``companion.eval``'s own (sequence_metrics, summarise, write_summary, the plots, render_sequence):
+OUT/vs_live/ takes the live tracker's boxes as the annotation, OUT/vs_truth/ (when the recording has
+the simulator's truth boxes) scores replay and live against the truth.  A recording cut by
 SIGTERM / a crash (torn last line, no closing manifest) replays up to its last complete event.
 """
 
@@ -329,52 +330,84 @@ def score(result: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def render_video(rec: Recording, result: dict[str, Any], path: Path, fps: float = 15.0) -> Path:
-    """Annotated replay video: truth green, live tracker blue, replay red (as `companion eval`)."""
-    import cv2
+def _eval_boxes(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """NaN rows (no box) -> `companion eval`'s convention: failed, box = last position, size 0."""
+    out = np.zeros_like(boxes)
+    failed = ~np.all(np.isfinite(boxes), axis=1)
+    last = np.zeros(4)
+    for i, b in enumerate(boxes):
+        if failed[i]:
+            out[i] = [last[0], last[1], 0.0, 0.0]
+        else:
+            out[i] = last = b
+    return out, failed
 
-    from companion.operator.liveview import annotate  # noqa: F401  (same drawing conventions)
 
-    rows = result["rows"]
-    if not rows:
-        raise ReplayError("nothing replayed: no video")
-    writer = None
-    try:
-        for r in rows:
-            img = cv2.imread(str(rec.dir / r["image"]), cv2.IMREAD_COLOR)
-            if img is None:
-                continue
-            if writer is None:
-                h, w = img.shape[:2]
-                writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-            for box, col, th in ((r["truth"], (0, 200, 0), 1), (r["live_box"], (255, 128, 0), 2), (r["replay_box"], (0, 0, 255), 2)):
-                if all(math.isfinite(v) for v in box):
-                    x, y, bw, bh = box
-                    cv2.rectangle(img, (int(x), int(y)), (int(x + bw), int(y + bh)), col, th)
-            cv2.putText(img, f"seq {r['seq']} live {r['live_state']} replay {r['replay_state']}", (8, 20),
-                        cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
-            writer.write(img)
-    finally:
-        if writer is not None:
-            writer.release()
-    return path
+def write_eval_outputs(out_dir: Path, name: str, rec: Recording, rows: list[dict], ref: np.ndarray,
+                       trackers: dict[str, np.ndarray], notes: list[str], render: bool) -> dict:
+    """The files `companion eval` writes (metrics.json, summary.md, success.png, precision.png,
+    render/NAME.mp4), with ``ref`` as the annotation, for one recording seen as one sequence."""
+    from companion.commands.eval import write_summary
+    from companion.eval.datasets import Sequence
+    from companion.eval.metrics import sequence_metrics
+    from companion.eval.plots import precision_plot, success_plot
+    from companion.eval.runner import summarise
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    per: dict[str, dict] = {}
+    for tname, boxes in trackers.items():
+        b, failed = _eval_boxes(np.asarray(boxes, float))
+        m = sequence_metrics(b, ref, failed)
+        m["boxes"], m["failed"] = b.tolist(), failed.astype(int).tolist()
+        per[tname] = m
+    summary = summarise({name: per})
+    summary["notes"] = notes
+    (out_dir / "metrics.json").write_text(json.dumps(summary, indent=1))
+    write_summary(out_dir / "summary.md", summary, notes)
+    success_plot(summary["mean"], out_dir / "success.png")
+    precision_plot(summary["mean"], out_dir / "precision.png")
+    if render and rows:
+        from companion.eval.render import render_sequence
+
+        ts = np.array([r["t"] for r in rows], float)
+        dt = float(np.median(np.diff(ts))) if len(ts) > 1 else 0.0
+        fps = 1.0 / dt if dt > 1e-3 else 15.0
+        seq = Sequence(name, [rec.dir / r["image"] for r in rows], np.asarray(ref, float), fps)
+        (out_dir / "render").mkdir(exist_ok=True)
+        render_sequence(seq, per, out_dir / "render" / f"{name}.mp4", fps=fps)
+    return summary
 
 
 def run_replay(directory: str | Path, profile=None, out: str | Path | None = None, render: bool = False) -> dict[str, Any]:
-    """Load, replay, score, write ``OUT/replay.json`` + ``OUT/boxes.csv`` (+ ``OUT/replay.mp4``)."""
+    """Load, replay, score; write OUT/replay.json + OUT/boxes.csv, and `companion eval`'s files in
+    OUT/vs_live/ (the live tracker's boxes as the annotation) and, when the recording has the
+    simulator's truth, OUT/vs_truth/ (replay and live against the truth)."""
     rec = load_recording(directory)
     result = replay_recording(rec, profile)
     metrics = score(result)
     out_dir = Path(out) if out else rec.dir / "replay"
     out_dir.mkdir(parents=True, exist_ok=True)
+    rows = result["rows"]
     with open(out_dir / "boxes.csv", "w", encoding="utf-8") as fh:
         fh.write("seq,t_s,live_state,live_x,live_y,live_w,live_h,replay_state,replay_x,replay_y,replay_w,replay_h,"
                  "truth_x,truth_y,truth_w,truth_h\n")
-        for r in result["rows"]:
+        for r in rows:
             vals = [r["seq"], f"{r['t']:.6f}", r["live_state"], *r["live_box"], r["replay_state"], *r["replay_box"], *r["truth"]]
             fh.write(",".join(str(v) for v in vals) + "\n")
-    if render and result["rows"]:
-        metrics["video"] = str(render_video(rec, result, out_dir / "replay.mp4"))
+    if rows:
+        name = rec.dir.name or "recording"
+        rp = np.array([r["replay_box"] for r in rows], float)
+        lv = np.array([r["live_box"] for r in rows], float)
+        tr = np.array([r["truth"] for r in rows], float)
+        notes = [f"recording {rec.dir} ({len(rows)} frames replayed, mode {result['mode']})",
+                 f"replay profile {result['profile']} (perception {result['perception']})"]
+        write_eval_outputs(out_dir / "vs_live", name, rec, rows, lv, {"replay": rp},
+                           notes + ["annotation = the live tracker's boxes (frames where it had none are left out)"], render)
+        metrics["outputs"] = [str(out_dir / "vs_live")]
+        if np.any(np.all(np.isfinite(tr), axis=1)):
+            write_eval_outputs(out_dir / "vs_truth", name, rec, rows, tr, {"replay": rp, "live": lv},
+                               notes + ["annotation = the simulator's true box"], render)
+            metrics["outputs"].append(str(out_dir / "vs_truth"))
     (out_dir / "replay.json").write_text(json.dumps(metrics, indent=1, allow_nan=False, default=str), encoding="utf-8")
     metrics["out_dir"] = str(out_dir)
     return metrics
