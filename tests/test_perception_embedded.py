@@ -167,3 +167,16 @@ def test_relative_weights_path_resolves_against_profile(tmp_path):
     from companion.perception import resolve_weights_path
 
     assert resolve_weights_path(prof) == tmp_path / "w" / "lite0.pth"
+
+
+def test_cap_keeps_the_gated_proposals_first(profile):
+    perc = build_perception(profile.with_overrides({"perception.max_detections": 4}))
+    img = scene()
+    for k in range(6):  # clutter far from the target
+        img[10 + 25 * k:20 + 25 * k, 5:25] = (200, 20 * k, 0)
+    box = np.array([120, 60, 60, 50], np.float32)
+    d = perc.process(Frame(t_s=0.0, seq=0, image_bgr=img), box)
+    assert 0 < len(d) <= 4
+    c = d.boxes_xywh_px[:, :2] + d.boxes_xywh_px[:, 2:] / 2
+    assert np.all(np.abs(c[:, 0] - 150) <= 3 * 60) and np.all(np.abs(c[:, 1] - 85) <= 3 * 50)
+    assert iou_xywh(box[None], d.boxes_xywh_px).max() >= 0.8

@@ -53,6 +53,9 @@ class RawDetections:
     scores: np.ndarray  # (N,) float32
     maps: FeatureMaps
     masks: np.ndarray | None = None  # (N, h, w) bool, image area at reduced resolution
+    # (N,) bool: boxes that survive the Perception's max_detections cap before any other
+    # (the proposals gated around the prior box); None = rank by score only
+    priority: np.ndarray | None = None
 
 
 @runtime_checkable
@@ -162,7 +165,10 @@ class DetectorPerception:
         scores = np.asarray(live.scores, np.float32).reshape(-1)
         masks = live.masks
         if boxes.shape[0] > self.max_detections:
-            keep = np.argsort(-scores, kind="stable")[: self.max_detections]
+            rank = -scores.astype(np.float64)
+            if live.priority is not None and len(live.priority) == len(scores):
+                rank = rank - 10.0 * np.asarray(live.priority, bool)  # scores lie in [0, 1]
+            keep = np.argsort(rank, kind="stable")[: self.max_detections]
             boxes, scores = boxes[keep], scores[keep]
             masks = masks[keep] if masks is not None else None
         feats = features_at(live.maps, box_centres(boxes))

@@ -58,7 +58,7 @@ class EmbeddedDetector:
         return g
 
     def _propose(self, img: np.ndarray, prior: np.ndarray | None):
-        return self._gen().propose(img, prior)
+        return self._gen().propose_prioritised(img, prior)
 
     def maps_for(self, images: Sequence[np.ndarray]) -> list[FeatureMaps]:
         """The backbone's feature maps for a batch of same-size BGR images (one forward pass)."""
@@ -90,12 +90,12 @@ class EmbeddedDetector:
         out = []
         for i, im in enumerate(images):
             if not need[i]:
-                b, s = np.zeros((0, 4), np.float32), np.zeros((0,), np.float32)
+                b, s, p = np.zeros((0, 4), np.float32), np.zeros((0,), np.float32), None
             elif i in futures:
-                b, s = futures[i].result()
+                b, s, p = futures[i].result()
             else:
-                b, s = self._propose(im, priors[i])
-            out.append(RawDetections(boxes_xywh_px=b, scores=s, maps=fms[i]))
+                b, s, p = self._propose(im, priors[i])
+            out.append(RawDetections(boxes_xywh_px=b, scores=s, maps=fms[i], priority=p))
         return out
 
     def close(self) -> None:

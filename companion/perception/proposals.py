@@ -4,11 +4,15 @@ Measured choice (system.md): MSER on gray with delta 1 and max_area raised to 1/
 plus bounding boxes of external contours of Canny edge maps at three thresholds, computed at a
 reduced long side (480 px).  No NMS: it throws away the right box when scores are weak.
 When a prior box (the previous / mask box) is given, proposals are gated to it (centre within
-3 box sizes, area 1/4..4x) and a native-resolution search of a window around it is added.
+3 box sizes, area 1/4..4x) and a native-resolution search of a window around it is added
+(:meth:`ProposalGenerator.propose`); :meth:`ProposalGenerator.propose_prioritised` returns those
+first, followed by the rest of the frame's proposals, so a capped list still allows a global search.
 
 Boxes are (x, y, w, h) float32 in pixels of the image passed in.  Scores in [0, 1] are an
-objectness cue: the share of the box's border ring that lies on (dilated) edges, i.e. how well
-the box is outlined by image contours.
+objectness cue, measured on the five real sequences as a ranking (share of frames whose top-300
+proposals still hold an IoU >= 0.5 box): colour contrast between the box and a ring around it
+(CIE Lab distance of the means; 0.78) times how well edges outline the box (0.41 alone: it
+favours tiny boxes; random ranking 0.65; all proposals 0.89).
 """
 
 from __future__ import annotations
@@ -53,6 +57,26 @@ class ProposalGenerator:
         return b, edges
 
     @staticmethod
+    def _contrast(boxes: np.ndarray, bgr_small: np.ndarray) -> np.ndarray:
+        """Lab distance between the mean colour inside each box and in a ring 25 % of its size around it."""
+        lab = cv2.cvtColor(bgr_small, cv2.COLOR_BGR2LAB).astype(np.float32)
+        ii = cv2.integral(lab, sdepth=cv2.CV_64F)
+        H, W = lab.shape[:2]
+
+        def rect(x0, y0, x1, y1):
+            x0 = np.clip(np.round(x0), 0, W).astype(int); x1 = np.clip(np.round(x1), 0, W).astype(int)
+            y0 = np.clip(np.round(y0), 0, H).astype(int); y1 = np.clip(np.round(y1), 0, H).astype(int)
+            return ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0], np.maximum((x1 - x0) * (y1 - y0), 0)[:, None]
+
+        x0, y0, bw, bh = boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3]
+        si, ai = rect(x0, y0, x0 + bw, y0 + bh)
+        so, ao = rect(x0 - 0.25 * bw, y0 - 0.25 * bh, x0 + 1.25 * bw, y0 + 1.25 * bh)
+        inner = si / np.maximum(ai, 1)
+        ring = (so - si) / np.maximum(ao - ai, 1)
+        d = np.linalg.norm(inner - ring, axis=1)
+        return np.where((ao - ai)[:, 0] > 0, d, 0.0)
+
+    @staticmethod
     def _ring_scores(boxes: np.ndarray, edges: np.ndarray) -> np.ndarray:
         """Share of edge pixels in a 2-px ring just inside each box's border (integral image)."""
         if len(boxes) == 0:
@@ -77,12 +101,17 @@ class ProposalGenerator:
     def _at_scale(self, bgr: np.ndarray, long_side: int) -> tuple[np.ndarray, np.ndarray]:
         h, w = bgr.shape[:2]
         s = min(1.0, long_side / max(h, w))
-        gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+        small = bgr
         if s < 1.0:
-            gray = cv2.resize(gray, (max(int(round(w * s)), 8), max(int(round(h * s)), 8)), interpolation=cv2.INTER_AREA)
+            small = cv2.resize(bgr, (max(int(round(w * s)), 8), max(int(round(h * s)), 8)), interpolation=cv2.INTER_AREA)
+        gray = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
         sx, sy = gray.shape[1] / w, gray.shape[0] / h
         b, edges = self._raw(gray)
-        scores = self._ring_scores(b, edges)
+        if len(b):
+            contrast = 1.0 - np.exp(-self._contrast(b, small) / 30.0)
+            scores = (contrast * (0.5 + 0.5 * self._ring_scores(b, edges))).astype(np.float32)
+        else:
+            scores = np.zeros((0,), np.float32)
         b = b.copy()
         b[:, [0, 2]] /= sx
         b[:, [1, 3]] /= sy
@@ -104,6 +133,27 @@ class ProposalGenerator:
         scores = np.concatenate(parts_s)
         keep = gate(boxes, prior)
         return boxes[keep], scores[keep]
+
+    def propose_prioritised(self, bgr: np.ndarray, prior_box_xywh: np.ndarray | None = None):
+        """(boxes, scores, priority): with a prior, the gated + window proposals first (priority True),
+        then every other full-frame proposal (False); without one, all proposals, priority False."""
+        boxes, scores = self._at_scale(bgr, self.long_side_px)
+        if prior_box_xywh is None:
+            return boxes, scores, np.zeros(len(boxes), bool)
+        prior = np.asarray(prior_box_xywh, np.float32).reshape(4)
+        g = gate(boxes, prior)
+        pb, ps = [boxes[g]], [scores[g]]
+        if self.window_factor > 0:
+            wb, ws = self._window(bgr, prior)
+            wg = gate(wb, prior)
+            pb.append(wb[wg])
+            ps.append(ws[wg])
+        pb, ps = np.concatenate(pb), np.concatenate(ps)
+        out_b = np.concatenate([pb, boxes[~g]])
+        out_s = np.concatenate([ps, scores[~g]])
+        pri = np.zeros(len(out_b), bool)
+        pri[: len(pb)] = True
+        return out_b, out_s, pri
 
     def _window(self, bgr: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         H, W = bgr.shape[:2]

@@ -1,0 +1,213 @@
+"""`companion bench [--out FILE] [--backends ...] [--seconds S]`: perception speed on this machine.
+
+For each backend: ms per 544x960 frame through ``Perception.process`` with batch 1 (no mask) and
+with the 2-image batch (live frame + target-masked copy, the paper's re-feed), the cost of the
+multi-scale feature sampling for 30 and 300 boxes, and the process's peak memory (RSS).  Each
+backend runs in its own subprocess so that its peak RSS is its own.  FastSAM / ONNX run with random
+weights (speed does not depend on the weights).  Output: JSON with the machine description.
+Backends: embedded, fastsam-s, fastsam-x, onnx-s, onnx-x (onnx-*: exported on the fly to a temp dir).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+
+DEFAULT_BACKENDS = ("embedded", "fastsam-s", "onnx-s", "fastsam-x")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="time the perception backends (ms per 544x960 frame, memory) as JSON")
+    p.add_argument("--out", default=None, help="write the JSON here (default: stdout only)")
+    p.add_argument("--backends", nargs="+", default=list(DEFAULT_BACKENDS),
+                   help=f"any of embedded, fastsam-s, fastsam-x, onnx-s, onnx-x (default: {' '.join(DEFAULT_BACKENDS)})")
+    p.add_argument("--seconds", type=float, default=5.0, help="timing budget per measurement (at least 3 runs)")
+    p.add_argument("--profile", default="indoor", help="profile whose perception section is used (sizes, thresholds)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: run one backend, print JSON
+    p.set_defaults(func=run)
+
+
+def machine() -> dict:
+    import cv2
+    import torch
+
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        import onnxruntime as ort
+
+        ort_v = ort.__version__
+    except ImportError:
+        ort_v = None
+    return {"cpu": cpu, "cores": os.cpu_count(), "cores_usable": len(os.sched_getaffinity(0)),
+            "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available(),
+            "opencv": cv2.__version__, "onnxruntime": ort_v, "python": platform.python_version(),
+            "platform": platform.platform(), "loadavg": list(os.getloadavg()),
+            "gpu": None, "note": "no GPU lent to this machine: GPU timings not measured here"}
+
+
+def _frame_image():
+    """A real 544x960 frame when the shared data is there (proposal counts depend on content), else synthetic."""
+    from pathlib import Path
+
+    import cv2
+    import numpy as np
+
+    root = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "sot" / "person11" / "img"
+    if root.is_dir():
+        files = sorted(root.iterdir())
+        img = cv2.imread(str(files[min(10, len(files) - 1)]))
+        if img is not None:
+            return cv2.resize(img, (960, 544), interpolation=cv2.INTER_AREA), "sot/person11 frame 11 resized", \
+                np.array([274, 130, 26, 47], np.float32)
+    rng = np.random.default_rng(0)
+    img = np.full((544, 960, 3), 110, np.uint8)
+    for _ in range(60):
+        x, y = rng.integers(0, 900), rng.integers(0, 500)
+        cv2.rectangle(img, (int(x), int(y)), (int(x + rng.integers(10, 120)), int(y + rng.integers(10, 120))),
+                      tuple(int(c) for c in rng.integers(0, 255, 3)), -1)
+    return img, "synthetic rectangles", np.array([400, 200, 80, 120], np.float32)
+
+
+def _time(fn, seconds: float, min_runs: int = 3) -> dict:
+    fn()  # warm-up (allocations, oneDNN primitives)
+    ts = []
+    t_end = time.perf_counter() + seconds
+    while len(ts) < min_runs or time.perf_counter() < t_end:
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+        if len(ts) >= 1000:
+            break
+    ts.sort()
+    return {"runs": len(ts), "median_ms": round(1000 * ts[len(ts) // 2], 2),
+            "p90_ms": round(1000 * ts[min(len(ts) - 1, int(0.9 * len(ts)))], 2), "min_ms": round(1000 * ts[0], 2)}
+
+
+def _one(name: str, args) -> dict:
+    import resource
+
+    import numpy as np
+    import torch
+
+    from companion.config import load_profile
+    from companion.messages import Frame
+    from companion.perception import build_perception
+    from companion.perception.base import DetectorPerception, box_centres, features_at
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    prof = load_profile(args.profile)
+    p = prof.perception
+    img, img_desc, mask_box = _frame_image()
+    res: dict = {"backend": name, "image": img_desc, "frame_wh": [960, 544]}
+    t0 = time.perf_counter()
+    if name == "embedded":
+        perc = build_perception(prof.with_overrides({"perception.backend": "embedded"}))
+        res["feature_input_wh"] = list(perc.detector.feature_input_wh)
+        res["proposal_long_side_px"] = perc.detector.proposal_long_side_px
+    elif name.startswith("fastsam-"):
+        from companion.perception.fastsam import FastSamDetector
+
+        det = FastSamDetector.random(name[-1], input_wh=(p.input_width_px, p.input_height_px),
+                                     score_threshold=p.score_threshold, iou_threshold=p.nms_iou_threshold,
+                                     max_detections=p.max_detections)
+        perc = DetectorPerception(det, p.max_detections, True)
+        res["input_wh"] = list(det.input_wh)
+    elif name.startswith("onnx-"):
+        import importlib.util
+        from pathlib import Path
+
+        from companion.perception.onnx_backend import OnnxDetector
+        from companion.perception.yolov8 import YoloV8Seg
+
+        tool = Path(__file__).resolve().parents[2] / "tools" / "export_detector.py"
+        spec = importlib.util.spec_from_file_location("export_detector", tool)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        tmp = tempfile.mkdtemp(prefix="bench-onnx-")
+        torch.manual_seed(0)
+        rep = mod.export(YoloV8Seg(name[-1], 1), Path(tmp), name, (p.input_width_px, p.input_height_px))
+        det = OnnxDetector(rep["onnx"], device=p.device, score_threshold=p.score_threshold,
+                           iou_threshold=p.nms_iou_threshold, max_detections=p.max_detections, threads=args.threads)
+        perc = DetectorPerception(det, p.max_detections, True)
+        res["providers"] = det.providers
+        res["input_wh"] = list(det.input_wh)
+    else:
+        raise SystemExit(f"unknown backend {name!r}")
+    res["build_s"] = round(time.perf_counter() - t0, 2)
+    frame = Frame(t_s=0.0, seq=0, image_bgr=img)
+    last = {}
+
+    def b1():
+        last["d"] = perc.process(frame)
+
+    def b2():
+        last["d2"] = perc.process(frame, mask_box)
+
+    res["batch1_no_mask"] = _time(b1, args.seconds)
+    res["batch2_masked_refeed"] = _time(b2, args.seconds)
+    res["batch2_fps"] = round(1000.0 / res["batch2_masked_refeed"]["median_ms"], 1)
+    res["detections_batch1"] = len(last["d"])
+    res["detections_batch2"] = len(last["d2"])
+    if hasattr(perc, "detector"):
+        det = perc.detector
+        raws = det.detect([img])
+        fm = raws[0].maps
+        res["feature_dim"] = fm.dim
+        pts = box_centres(np.asarray(raws[0].boxes_xywh_px).reshape(-1, 4))
+        pts = np.resize(pts, (300, 2)) if len(pts) else np.zeros((300, 2), np.float32) + 100
+        res["features_at_30_boxes"] = _time(lambda: features_at(fm, pts[:30]), min(args.seconds, 1.0))
+        res["features_at_300_boxes"] = _time(lambda: features_at(fm, pts), min(args.seconds, 1.0))
+        if name == "embedded":
+            import cv2  # noqa: F401
+
+            res["embedded_parts"] = {
+                "proposals_full_frame": _time(lambda: det._propose(img, None), min(args.seconds, 2.0)),
+                "proposals_gated_with_window": _time(lambda: det._propose(img, mask_box), min(args.seconds, 2.0)),
+                "backbone_batch1": _time(lambda: det.maps_for([img]), min(args.seconds, 2.0)),
+                "backbone_batch2": _time(lambda: det.maps_for([img, img]), min(args.seconds, 2.0)),
+            }
+    res["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+    return res
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.one:
+        print(json.dumps(_one(args.one, args)))
+        return 0
+    out = {"command": "companion bench " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "companion bench",
+           "machine": machine(), "seconds": args.seconds, "profile": args.profile, "results": []}
+    env = dict(os.environ)
+    for name in args.backends:
+        cmd = [sys.executable, "-m", "companion", "bench", "--one", name, "--seconds", str(args.seconds),
+               "--profile", args.profile, "--threads", str(args.threads)]
+        print(f"bench: {name} ...", file=sys.stderr, flush=True)
+        r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        if r.returncode != 0:
+            out["results"].append({"backend": name, "error": (r.stderr or r.stdout)[-2000:]})
+            continue
+        res = json.loads(r.stdout.strip().splitlines()[-1])
+        out["results"].append(res)
+        print(f"bench: {name}: batch1 {res['batch1_no_mask']['median_ms']} ms, batch2 (masked re-feed) "
+              f"{res['batch2_masked_refeed']['median_ms']} ms, peak RSS {res['peak_rss_mb']} MB", file=sys.stderr)
+    text = json.dumps(out, indent=1)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(text + "\n")
+    print(text)
+    return 0 if all("error" not in r for r in out["results"]) else 1
