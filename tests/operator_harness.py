@@ -1,16 +1,14 @@
 """A simulated flight with the operator side attached, for the live-view and recording tests.
 
 Two processes, like `companion sim`: the simulator peer (``python -m companion.sim.peer``: mock PX4
-over MAVLink/UDP + rotorpy + scenario camera on a TCP frame port) and the real App (MAVSDK link,
-SimCameraClient, perception, Tracker, VisualController) with :func:`attach_operator` — run by
-``python tests/operator_harness.py app ...``, which prints ``{"operator": URL}`` once its server
-is up.  ``Flight`` starts both, talks to the mock's control channel and stops everything.
+over MAVLink/UDP + rotorpy + scenario camera on a TCP frame port) and the product itself,
+``companion run --connect udpin://... --camera sim://... [--record DIR]`` (pipeline.build_app +
+attach_operator).  ``Flight`` starts both, waits for the operator server, talks to the mock's
+control channel and stops everything.
 """
 
 from __future__ import annotations
 
-import argparse
-import asyncio
 import json
 import os
 import socket
@@ -48,7 +46,10 @@ class Flight:
     """``with Flight(tmp, profile_path, ...) as f``: f.url, f.mock_state(), f.app (Popen)."""
 
     def __init__(self, tmp: Path, profile: Path, scenario: str = "corridor", record_dir: Path | None = None):
+        from companion.config import load_profile
+
         self.tmp, self.profile, self.scenario, self.record_dir = Path(tmp), profile, scenario, record_dir
+        self.http_port = load_profile(profile).prompt.port
         self.procs: list[subprocess.Popen] = []
         self.url = ""
         self.control_port = 0
@@ -67,17 +68,16 @@ class Flight:
         if not line:
             raise RuntimeError("simulator peer died: " + (self.tmp / "peer.log").read_text()[-2000:])
         self.control_port = json.loads(line)["control_port"]
-        cmd = [sys.executable, str(Path(__file__).resolve()), "app", "--profile", str(self.profile),
-               "--connect", f"udpin://127.0.0.1:{udp}", "--frame-port", str(fport)]
+        # The product itself: `companion run` (pipeline.build_app + attach_operator).
+        cmd = [sys.executable, "-m", "companion", "run", "--profile", str(self.profile),
+               "--connect", f"udpin://127.0.0.1:{udp}", "--camera", f"sim://127.0.0.1:{fport}"]
         if self.record_dir is not None:
             cmd += ["--record", str(self.record_dir)]
         self.app_log = open(self.tmp / "app.log", "w")
-        self.app = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.app_log, text=True, env=env)
+        self.app = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=self.app_log, text=True, env=env)
         self.procs.append(self.app)
-        line = self.app.stdout.readline()
-        if not line:
-            raise RuntimeError("app died: " + (self.tmp / "app.log").read_text()[-3000:])
-        self.url = json.loads(line)["operator"].rstrip("/")
+        self.url = f"http://127.0.0.1:{self.http_port}"
+        self.wait(lambda: self.app.poll() is None and self.status(), 90, "the operator server")
         return self
 
     def mock_state(self) -> dict:
@@ -106,6 +106,8 @@ class Flight:
             if last and not isinstance(last, Exception):
                 return last
             time.sleep(every_s)
+        if self.app.poll() is not None:
+            what += f" (the app exited with {self.app.returncode})"
         raise AssertionError(f"timed out waiting for {what}: last {last!r}\n--- app log\n"
                              + (self.tmp / "app.log").read_text()[-3000:])
 
@@ -127,46 +129,3 @@ class Flight:
         for fh in (getattr(self, "peer_log", None), getattr(self, "app_log", None)):
             if fh is not None:
                 fh.close()
-
-
-# ---------------------------------------------------------------------------- the app process
-async def run_app(a) -> int:
-    from companion.app import App
-    from companion.config import load_profile
-    from companion.control.visual_controller import VisualController
-    from companion.frames import PinholeCamera
-    from companion.operator import attach_operator
-    from companion.perception import build_perception
-    from companion.sim.frame_link import SimCameraClient
-    from companion.tracking import Tracker
-
-    prof = load_profile(a.profile)
-    cam_model = PinholeCamera.from_config(prof.camera)
-    app = App(prof, command_source=VisualController(prof.controller, cam_model),
-              camera=SimCameraClient("127.0.0.1", a.frame_port, prof.camera), perception=build_perception(prof),
-              tracker=Tracker(prof.tracker, cam_model), connect_url=a.connect)
-    op = attach_operator(app, prof, record_dir=a.record)
-    async with op:
-        print(json.dumps({"operator": op.server.url}), flush=True)
-        return await app.run()
-
-
-def main() -> int:
-    ap = argparse.ArgumentParser()
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("app")
-    p.add_argument("--profile", required=True)
-    p.add_argument("--connect", required=True)
-    p.add_argument("--frame-port", type=int, required=True)
-    p.add_argument("--record", default=None)
-    a = ap.parse_args()
-    import logging
-    import torch
-
-    torch.set_num_threads(1)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    return asyncio.run(run_app(a))
-
-
-if __name__ == "__main__":
-    sys.exit(main())
