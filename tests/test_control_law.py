@@ -113,3 +113,17 @@ def test_derivative_and_filter():
         a = law.complementary_filter(a, 5.0, 0.15)
     assert math.isclose(a, 5.0)
     assert math.isclose(law.complementary_filter(0.0, 5.0, 0.15), 0.85 * 5.0)
+
+
+def test_level_force_keeps_altitude_decoupled_from_the_push():
+    """Stand-off mode's force: a forward push at any pitch never asks for less lift than m g."""
+    R = rot_frd_ned_to_flu_enu(quat_to_rot(quat_from_euler_zyx(0.0, math.radians(-25), 0.3)))
+    psi = yaw_of_rot(R)
+    a = np.array([5.0, 0.0, 0.0])
+    paper = law.desired_force(1.3, R, a)
+    level = law.desired_force_level(1.3, psi, a)
+    assert paper[2] < 1.3 * GRAVITY_MPS2 - 2.0  # the paper's R a pushes down when nose-down
+    assert math.isclose(level[2], 1.3 * GRAVITY_MPS2)
+    assert math.isclose(math.atan2(level[1], level[0]), psi)  # along the heading
+    left = law.desired_force_level(1.3, psi, np.array([0.0, 1.0, 0.0]))
+    assert math.isclose(math.atan2(left[1], left[0]), psi + math.pi / 2)

@@ -197,3 +197,23 @@ def test_standoff_brakes_on_fast_growth():
     steady = run(make("standoff"), lambda t: est(CX, CY, t, h=h0 * math.exp(0.6 * 0.59), seq=0), n=3)
     assert cmd.info["eta_1ps"] > 0.4
     assert cmd.info["a_bar_mps2"] < steady.info["a_bar_mps2"] - 1.0
+
+
+def test_standoff_push_is_bounded_by_the_view():
+    """A fixed camera pitches with the push: a_bar never asks for a pitch that puts the box out."""
+    p = load_profile("outdoor")
+    c = VisualController(p.controller, PinholeCamera.from_config(p.camera))
+    cmd = run(c, lambda t: est(CX, CY, t, h=15, seq=int(t * 100)), n=10)  # tiny, far box: full push
+    half_fov = 0.5 * CAM.vertical_fov_rad()
+    assert cmd.info["a_bar_mps2"] <= cmd.info["a_view_max_mps2"] + 1e-12
+    assert math.atan2(cmd.info["a_view_max_mps2"], 9.80665) < half_fov
+    assert cmd.info["a_view_max_mps2"] < p.controller.standoff.accel_max_mps2
+
+
+def test_paper_and_standoff_modes_switch_at_run_time():
+    c = make("standoff")
+    assert c.gains.kp_tau == PROFILE.controller.standoff.kp_tau
+    c.mode = "paper"
+    assert c.gains.kp_tau == PROFILE.controller.kp_tau == 0.08
+    cmd = run(c, lambda t: est(CX, CY, t))
+    assert cmd.info["mode"] == "paper" and math.isclose(cmd.info["a_bar_mps2"], PROFILE.controller.pitch_accel_mps2)
