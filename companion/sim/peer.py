@@ -7,8 +7,9 @@ Run (``companion sim`` does this for you)::
         --mavlink udpout:127.0.0.1:14540 --frame-port 5600 --truth-log truth.jsonl --log px4.jsonl
 
 Every other flag goes to :mod:`companion.sim.mock_px4` unchanged.  The camera is a mock extension
-(:func:`attach`): the physics hook stores the newest vehicle state, a render thread draws a frame
-from it every ``1 / sim.camera_rate_hz`` s and publishes it on 127.0.0.1:frame_port.
+(:func:`attach`): the physics hook shares the newest vehicle state with a render PROCESS (niced,
+so that the GIL and a busy host never stall the mock's physics and telemetry), which draws a
+frame every ``1 / sim.camera_rate_hz`` s and publishes it on 127.0.0.1:frame_port.
 
 Scenario time: t = 0 at the first physics step in OFFBOARD (the target waits for the drone), so a
 seed gives the same target path whatever the app's start-up took.  Collisions with the scenario's
@@ -25,7 +26,6 @@ from __future__ import annotations
 
 import json
 import sys
-import threading
 import time
 
 import numpy as np
@@ -38,13 +38,84 @@ def camera_from_profile(profile) -> PinholeCamera:
     return PinholeCamera(c.fx_px, c.fy_px, c.cx_px, c.cy_px, c.width_px, c.height_px, profile.sim.camera_mount_pitch_deg)
 
 
+_N_SHARED = 13  # valid, t, t_world, pos(3), q(4), omega(3)
+
+
+def render_main(cfg: dict, shared, stop, port_q, parent_pid: int) -> None:
+    """The render process: at the camera rate, read the newest vehicle state from ``shared``, render,
+    publish on the frame server, log a ``frame`` record.  Runs niced, so that the mock's physics and
+    telemetry win the CPU on a busy host; exits when the parent goes away."""
+    import os
+
+    from companion.sim import scenarios
+    from companion.sim.frame_link import FrameServer
+    from companion.sim.render import Renderer
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, int(cfg.get("nice", 2)))  # absolute: the mock may run raised
+    except OSError:
+        pass
+    world = scenarios.build(cfg["scenario"], cfg["seed"])
+    cam = PinholeCamera(cfg["fx"], cfg["fy"], cfg["cx"], cfg["cy"], cfg["width"], cfg["height"], cfg["mount_pitch_deg"])
+    renderer = Renderer(world, cam, seed=cfg["seed"], noise_std=cfg["noise_std"], exposure_s=cfg["exposure_s"])
+    server = FrameServer("127.0.0.1", cfg["frame_port"])
+    port_q.put(server.port)
+    log = open(cfg["truth_log"], "a", buffering=1, encoding="utf-8") if cfg.get("truth_log") else None
+    period = 1.0 / cfg["rate_hz"]
+    nxt = time.monotonic()
+    last_stats = nxt
+    seq = late = 0
+    render_ms: list[float] = []
+    r2 = (lambda b: None if b is None else [round(float(x), 2) for x in b])
+    try:
+        while not stop.is_set():
+            if os.getppid() != parent_pid:
+                break
+            now = time.monotonic()
+            if now < nxt:
+                time.sleep(min(0.05, nxt - now))
+                continue
+            if now - nxt > period:
+                skipped = int((now - nxt) / period)
+                late += skipped
+                nxt += skipped * period
+            nxt += period
+            with shared.get_lock():
+                v = np.array(shared[:], float)
+            if v[0] < 0.5:
+                continue
+            tw, pos, q, omega = v[2], v[3:6], v[6:10], v[10:13]
+            t0 = time.monotonic()
+            res = renderer.render(tw, pos, quat_to_rot(q), omega, seq=seq)
+            ms = (time.monotonic() - t0) * 1000.0
+            server.publish(seq, t0, res.image_bgr, res.truth_box_xywh_px)
+            if log is not None:
+                log.write(json.dumps({"kind": "frame", "seq": seq, "t_s": t0, "t_world": tw,
+                                      "truth": r2(res.truth_box_xywh_px), "in_image": r2(res.in_image_box_xywh_px),
+                                      "visible": round(res.visible_fraction, 3), "render_ms": round(ms, 2)},
+                                     separators=(",", ":")) + "\n")
+            render_ms.append(ms)
+            seq += 1
+            if t0 - last_stats >= 1.0 and log is not None:
+                last_stats = t0
+                log.write(json.dumps({"kind": "render_stats", "t_s": t0, "frames": seq, "late": late,
+                                      "dropped": server.dropped, "clients": server.n_clients,
+                                      "render_ms_mean": round(float(np.mean(render_ms[-60:])), 2)}) + "\n")
+    finally:
+        server.close()
+        if log is not None:
+            log.close()
+
+
 class SimCamera:
-    """The extension's state: latest vehicle state in, frames out."""
+    """The extension: the physics hook shares the newest vehicle state with the render process,
+    checks collisions and logs ground truth."""
 
     def __init__(self, mock, options: dict):
+        import multiprocessing as mp
+        import os
+
         from companion.sim import scenarios
-        from companion.sim.frame_link import FrameServer
-        from companion.sim.render import Renderer
 
         profile = options.get("profile")
         if profile is None:
@@ -55,60 +126,57 @@ class SimCamera:
         self.world = scenarios.build(str(options.get("scenario", "park-run")), self.seed)
         self.camera = camera_from_profile(profile)
         self.rate_hz = float(options.get("camera_rate_hz", profile.sim.camera_rate_hz))
-        self.renderer = Renderer(self.world, self.camera, seed=self.seed,
-                                 noise_std=float(options.get("noise_std", 2.0)),
-                                 exposure_s=float(options.get("exposure_s", 0.008)))
-        self.server = FrameServer("127.0.0.1", int(options.get("frame_port", 0)))
         path = options.get("truth_log")
         self._log = open(path, "a", buffering=1, encoding="utf-8") if path else None
-        self._log_lock = threading.Lock()
-        self._lock = threading.Lock()
-        self._latest = None  # (t, state, mode)
         self.t_go: float | None = None
         self.immediate = bool(options.get("start_immediately", False))
-        self._steps = 0
         self._last_truth_t = -1.0
-        self.frames = 0
-        self.late = 0
-        self._render_ms: list[float] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._render_loop, name="sim-render", daemon=True)
+        c = self.camera
+        cfg = {"scenario": self.world.name, "seed": self.seed, "fx": c.fx_px, "fy": c.fy_px, "cx": c.cx_px,
+               "cy": c.cy_px, "width": c.width_px, "height": c.height_px,
+               "mount_pitch_deg": profile.sim.camera_mount_pitch_deg, "rate_hz": self.rate_hz,
+               "noise_std": float(options.get("noise_std", 2.0)), "exposure_s": float(options.get("exposure_s", 0.008)),
+               "frame_port": int(options.get("frame_port", 0)), "truth_log": path,
+               "nice": int(options.get("render_nice", 2))}
+        ctx = mp.get_context("spawn")
+        self._shared = ctx.Array("d", _N_SHARED, lock=True)
+        self._stop = ctx.Event()
+        port_q = ctx.Queue()
+        self._proc = ctx.Process(target=render_main, args=(cfg, self._shared, self._stop, port_q, os.getpid()),
+                                 name="sim-render", daemon=True)
+        self._proc.start()
+        self.port = int(port_q.get(timeout=60))
         self.write({"kind": "camera", "t_s": time.monotonic(), "scenario": self.world.name, "seed": self.seed,
-                    "rate_hz": self.rate_hz, "width": self.camera.width_px, "height": self.camera.height_px,
-                    "frame_port": self.server.port, "description": self.world.description})
-        print(f"sim camera: {self.camera.width_px}x{self.camera.height_px} at {self.rate_hz:g} Hz "
-              f"(sim.camera_rate_hz) on 127.0.0.1:{self.server.port}, scenario {self.world.name} seed {self.seed}",
-              file=sys.stderr, flush=True)
-        self._thread.start()
+                    "rate_hz": self.rate_hz, "width": c.width_px, "height": c.height_px,
+                    "frame_port": self.port, "description": self.world.description})
+        print(f"sim camera: {c.width_px}x{c.height_px} at {self.rate_hz:g} Hz (sim.camera_rate_hz) on "
+              f"127.0.0.1:{self.port}, scenario {self.world.name} seed {self.seed}, rendered in process "
+              f"{self._proc.pid}", file=sys.stderr, flush=True)
 
     def write(self, rec: dict) -> None:
         if self._log is not None:
-            with self._log_lock:
-                self._log.write(json.dumps(rec, separators=(",", ":")) + "\n")
+            self._log.write(json.dumps(rec, separators=(",", ":")) + "\n")
 
     def t_world(self, t: float) -> float:
-        if self.t_go is None:
-            return 0.0
-        return t - self.t_go
+        return 0.0 if self.t_go is None else t - self.t_go
 
     # called by the mock after every physics step (its thread): keep it cheap
     def hook(self, t: float, state, mode: str) -> None:
         if self.t_go is None and (mode == "OFFBOARD" or self.immediate):
             self.t_go = t
-        with self._lock:
-            self._latest = (t, state, mode)
-        self._steps += 1
+        tw = self.t_world(t)
+        with self._shared.get_lock():
+            self._shared[:] = [1.0, t, tw, *map(float, state.position_ned_m), *map(float, state.q_frd_to_ned),
+                               *map(float, state.omega_frd_radps)]
         if t - self._last_truth_t < 0.02:
             return
         self._last_truth_t = t
-        tw = self.t_world(t)
         hit = None
         if not state.crashed:
             hit = self.world.collision(state.position_ned_m, tw)
             if hit is not None and hasattr(self.mock.vehicle, "crash"):
                 self.mock.vehicle.crash(f"collided with {hit}")
         tgt = self.world.target
-        p, _ = tgt.path.at(tw)
         self.write({"kind": "truth", "t_s": t, "t_world": tw, "mode": mode,
                     "pos": [round(float(x), 4) for x in state.position_ned_m],
                     "vel": [round(float(x), 4) for x in state.velocity_ned_mps],
@@ -118,48 +186,15 @@ class SimCamera:
                     "target_pos": [round(float(x), 4) for x in tgt.centre(tw)],
                     "target_speed": round(tgt.path.speed_at(tw), 3), "collision": hit})
 
-    def _render_loop(self) -> None:
-        period = 1.0 / self.rate_hz
-        nxt = time.monotonic()
-        last_stats = nxt
-        seq = 0
-        while not self._stop.is_set():
-            now = time.monotonic()
-            if now < nxt:
-                time.sleep(nxt - now)
-                continue
-            if now - nxt > period:
-                skipped = int((now - nxt) / period)
-                self.late += skipped
-                nxt += skipped * period
-            nxt += period
-            with self._lock:
-                latest = self._latest
-            if latest is None:
-                continue
-            t, s, _mode = latest
-            t0 = time.monotonic()
-            tw = self.t_world(t)
-            res = self.renderer.render(tw, s.position_ned_m, quat_to_rot(s.q_frd_to_ned), s.omega_frd_radps, seq=seq)
-            ms = (time.monotonic() - t0) * 1000.0
-            self.server.publish(seq, t0, res.image_bgr, res.truth_box_xywh_px)
-            r = (lambda b: None if b is None else [round(float(x), 2) for x in b])
-            self.write({"kind": "frame", "seq": seq, "t_s": t0, "t_world": tw, "truth": r(res.truth_box_xywh_px),
-                        "in_image": r(res.in_image_box_xywh_px), "visible": round(res.visible_fraction, 3),
-                        "render_ms": round(ms, 2)})
-            self._render_ms.append(ms)
-            seq += 1
-            self.frames = seq
-            if t0 - last_stats >= 1.0:
-                last_stats = t0
-                self.write({"kind": "render_stats", "t_s": t0, "frames": self.frames, "late": self.late,
-                            "dropped": self.server.dropped, "clients": self.server.n_clients,
-                            "render_ms_mean": round(float(np.mean(self._render_ms[-60:])), 2)})
-
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=1.0)
-        self.server.close()
+        self._proc.join(timeout=2.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(timeout=2.0)
+        if self._log is not None:
+            self._log.close()
+            self._log = None
 
 
 def attach(mock, options: dict):
@@ -184,7 +219,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frame-port", type=int, default=0)
     p.add_argument("--truth-log", default=None)
     p.add_argument("--camera-rate", type=float, default=None, help="Hz (default: the profile's sim.camera_rate_hz)")
+    p.add_argument("--priority", type=int, default=-5,
+                   help="nice value of the mock (physics + telemetry), default -5 where permitted: a real "
+                        "autopilot never stalls, so a busy host must not make the simulated one stall")
     args, rest = p.parse_known_args(argv)
+    import os
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, args.priority)
+    except OSError:
+        pass  # not permitted: run at the default priority
     seed = 0
     if "--seed" in rest:
         seed = int(rest[rest.index("--seed") + 1])

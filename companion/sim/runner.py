@@ -51,8 +51,8 @@ class _Observer:
         self.last_est = None
 
     def on_frame(self, frame):
-        if self.first_truth is None and frame.truth_box_xywh_px is not None:
-            self.first_truth = (frame.seq, frame.truth_box_xywh_px, frame.size_wh_px)
+        if frame.truth_box_xywh_px is not None:
+            self.first_truth = (frame.seq, frame.truth_box_xywh_px, frame.size_wh_px)  # the newest, in fact
 
     def on_detections(self, frame, dets):
         self.rec.processed.append((frame.t_s, frame.seq, frame.truth_box_xywh_px, len(dets)))
@@ -221,7 +221,10 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
             now = time.monotonic()
             if peer.poll() is not None:
                 app.request_stop("simulator peer exited")
-            if rec.prompt_t_s is None and obs.first_truth is not None and obs.state == "WAITING_FOR_TARGET":
+            # click once; again every 2 s while nothing got selected (before the first engagement only:
+            # after a loss the app must cope by itself)
+            if (obs.first_truth is not None and obs.state == "WAITING_FOR_TARGET" and rec.engaged_t_s is None
+                    and (rec.prompt_t_s is None or (now - rec.prompt_t_s > 2.0 and app.snapshot().track_state == "idle"))):
                 _seq, (x, y, w, h), _wh = obs.first_truth
                 try:
                     inbox.put(PointPrompt(x + w / 2, y + h / 2))
