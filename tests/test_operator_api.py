@@ -173,6 +173,32 @@ async def test_token(srv):
     assert calls.calls == [("point", 1.0, 1.0), ("release",)]
 
 
+async def test_foreign_host_header_is_refused_without_token(srv):
+    s, calls = await srv()
+    for host in ("evil.example", "evil.example:8765", "127.0.0.1.evil.example"):
+        st, j, _ = await post(s.port, "/api/prompt", {"x": 1, "y": 1}, headers={"Host": host})
+        assert (st, j["error"]) == (403, "bad_host")
+        st, j, _ = await request(s.port, "GET", "/api/status", headers={"Host": host})
+        assert (st, j["error"]) == (403, "bad_host")
+    assert calls.calls == []
+    for host in ("127.0.0.1", f"127.0.0.1:{s.port}", f"localhost:{s.port}", f"[::1]:{s.port}"):
+        st, _, _ = await post(s.port, "/api/release", {}, headers={"Host": host})
+        assert st == 202
+    s2, _ = await srv(token="t")  # with a token any name is fine
+    st, _, _ = await post(s2.port, "/api/release", {}, headers={"Host": "drone.local", "X-Companion-Token": "t"})
+    assert st == 202
+
+
+def test_recording_manifest_never_holds_the_token(tmp_path):
+    from companion.config import load_profile
+    from companion.operator.recorder import Recorder
+
+    prof = load_profile("indoor").with_overrides({"prompt.host": "0.0.0.0", "prompt.token": "hunter2"})
+    Recorder(tmp_path / "r", prof).start().close()
+    text = (tmp_path / "r" / "manifest.json").read_text()
+    assert "hunter2" not in text and "<redacted>" in text
+
+
 def test_token_required_off_loopback():
     with pytest.raises(ValueError, match="token"):
         PromptConfig(host="0.0.0.0", token="")
@@ -262,7 +288,7 @@ async def test_stream_sends_annotated_jpegs_and_drops_for_slow_viewers(srv):
     s, _ = await srv()
     lv = s.liveview
     reader, writer = await asyncio.open_connection("127.0.0.1", s.port)
-    writer.write(b"GET /stream.mjpg HTTP/1.1\r\nHost: x\r\n\r\n")
+    writer.write(b"GET /stream.mjpg HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
     await writer.drain()
     head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 5)
     assert b"multipart/x-mixed-replace" in head

@@ -6,7 +6,8 @@ encodes images and writes.  Nothing on the app's loop waits for the disk.
 
 Layout of a recording directory::
 
-    manifest.json          format, start times, the profile used (JSON + TOML), argv; rewritten at close
+    manifest.json          format, start times, the profile used (JSON + TOML, prompt.token redacted),
+                           argv; rewritten at close
     events-00000.jsonl     one JSON object per line, in the order the app produced them;
     events-00001.jsonl     a new segment past record.rotate_mb
     frames/00000042.jpg    the image of processed frame 42 (every record.frame_every-th; .png if lossless)
@@ -148,6 +149,10 @@ class Recorder:
     def _write_manifest(self, closed: bool) -> None:
         from companion.config import profile_to_toml
 
+        # The operator token is a credential: a recording is shared, so it never carries it.
+        prof = self.profile
+        if prof.prompt.token:
+            prof = prof.with_overrides({"prompt.token": "<redacted>"})
         m = {
             "format": FORMAT,
             "created_utc": getattr(self, "_created", None) or _dt.datetime.now(_dt.timezone.utc).isoformat(),
@@ -155,8 +160,8 @@ class Recorder:
             "argv": self.argv,
             "profile_name": getattr(self.profile, "name", ""),
             "profile_source": getattr(self.profile, "source_path", None),
-            "profile": self.profile.model_dump(mode="json"),
-            "profile_toml": profile_to_toml(self.profile),
+            "profile": prof.model_dump(mode="json"),
+            "profile_toml": profile_to_toml(prof),
             "frame_every": self.cfg.frame_every,
             "image_format": self.cfg.image_format,
             "segments": self._seg + 1,

@@ -17,6 +17,10 @@ JSON API (every answer is JSON ``{"ok": true, ...}`` or ``{"ok": false, "error":
     GET  /stream.mjpg  multipart/x-mixed-replace JPEG stream (white: detections, red: target)
     GET  /             the live view page (static/index.html)
 
+The page itself needs no token; open it as ``http://HOST:PORT/?token=T`` and it sends the token
+with every call.  Without a token (loopback only) the ``Host`` header must name the loopback host or
+the bound address, so a web page cannot reach the API through DNS rebinding.
+
 POST bodies must be ``Content-Type: application/json`` (this also keeps a web page from posting
 to the loopback server with a plain form).  Errors, each of which changes nothing:
 
@@ -24,6 +28,7 @@ to the loopback server with a plain form).  Errors, each of which changes nothin
     400 bad_json         body is not JSON (NaN / Infinity rejected too)
     401 token_missing    a token is configured and none was sent
     403 token_wrong      the token sent is not the configured one
+    403 bad_host         no token configured and the Host header is not a loopback name (DNS rebinding)
     404 not_found        405 method_not_allowed     411 length_required (no Content-Length / chunked)
     413 body_too_large   Content-Length above prompt.max_body_bytes (the body is never read)
     415 not_json         Content-Type is not application/json
@@ -162,6 +167,7 @@ class OperatorServer:
         self.counters = {"requests": 0, "accepted": 0, "rejected": 0, "stream_frames": 0}
         self._server: asyncio.base_events.Server | None = None
         self._streams: set[asyncio.StreamWriter] = set()
+        self._tasks: set[asyncio.Task] = set()
         self.port: int | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -176,6 +182,11 @@ class OperatorServer:
             self._server.close()
         for w in list(self._streams):
             w.close()
+        tasks = [t for t in self._tasks if t is not asyncio.current_task()]
+        for t in tasks:
+            t.cancel()
+        if tasks:
+            await asyncio.wait(tasks, timeout=2.0)
         if self._server is not None:
             try:
                 await asyncio.wait_for(self._server.wait_closed(), 2.0)
@@ -190,6 +201,8 @@ class OperatorServer:
 
     # ------------------------------------------------------------------ HTTP plumbing
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        task = asyncio.current_task()
+        self._tasks.add(task)
         try:
             await self._handle_one(reader, writer)
         except (ConnectionError, asyncio.IncompleteReadError):
@@ -198,6 +211,7 @@ class OperatorServer:
             log.exception("operator server: request failed")
         finally:
             self._streams.discard(writer)
+            self._tasks.discard(task)
             await self._linger(reader, writer)
 
     @staticmethod
@@ -269,6 +283,7 @@ class OperatorServer:
                                f"more than {self.cfg.max_requests_per_s:g} requests/s; retry in {retry:.2f} s",
                                {"Retry-After": str(max(1, math.ceil(retry)))})
         self._check_token(headers, query)
+        self._check_host(headers)
         if path == "/api/status":
             return await self._send_json(writer, 200, {"ok": True, "status": self.status()})
         if path == "/stream.mjpg":
@@ -294,6 +309,18 @@ class OperatorServer:
             raise ApiError(401, "token_missing", "send the token as X-Companion-Token or ?token=")
         if not hmac.compare_digest(got.encode(), token.encode()):
             raise ApiError(403, "token_wrong", "wrong token")
+
+    _LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1", "[::1]")
+
+    def _check_host(self, headers: dict) -> None:
+        if self.cfg.token:
+            return  # the token is the protection; the server may be reached under any name
+        host = headers.get("host")
+        if host is None:
+            return  # HTTP/1.0 clients and scripts; browsers always send Host
+        name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
+        if name.lower() not in self._LOOPBACK_NAMES and name != self.cfg.host:
+            raise ApiError(403, "bad_host", f"Host {host!r} is not this loopback server (DNS rebinding?)")
 
     async def _read_json(self, headers: dict, reader: asyncio.StreamReader, allow_empty: bool) -> Any:
         if "chunked" in headers.get("transfer-encoding", "").lower():
