@@ -23,6 +23,7 @@ Safety (what the app promises; states in :mod:`companion.app_state`):
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import math
 import signal
@@ -31,6 +32,7 @@ import time
 
 import numpy as np
 
+from companion.app_workers import AppWorkers
 from companion.app_state import COMMANDING, ENGAGED, AppSnapshot, Counters, FlightState, effective_track_state
 from companion.config import Profile
 from companion.control.hover import HoverHold
@@ -43,7 +45,7 @@ log = logging.getLogger("companion.app")
 S = FlightState
 
 
-class App:
+class App(AppWorkers):
     def __init__(self, profile: Profile, *, command_source, camera=None, perception=None, tracker=None,
                  inbox: PromptInbox | None = None, observers=(), connect_url: str | None = None,
                  link: AutopilotLink | None = None, handle_signals: bool = True):
@@ -78,7 +80,7 @@ class App:
         self._frame = self._dets = self._estimate = self._last_cmd = None
         self._last_frame_t = -math.inf
         self._last_imu_t = None
-        self._link_was_ok = True
+        self._last_mode = "UNKNOWN"
 
     # ------------------------------------------------------------------ public API
     def add_observer(self, observer) -> None:
@@ -158,6 +160,11 @@ class App:
                 log.error("%s", e)
                 self._transition(S.DONE, f"link error: {e}")
                 return 2
+            # Everything allocated so far (torch, numpy, MAVSDK, the test runner...) is permanent:
+            # freezing it keeps full collections from scanning it (43-85 ms gen2 pauses measured
+            # in a pytest process, enough to trip the 100 ms command watchdog).
+            gc.collect()
+            gc.freeze()
             self._start_threads()
             self._transition(S.WAITING_FOR_TARGET, "autopilot connected")
             await self._control_loop()
@@ -166,15 +173,6 @@ class App:
             for sig in installed:
                 self._loop.remove_signal_handler(sig)
         return code
-
-    def _start_threads(self) -> None:
-        self._threads = [threading.Thread(target=self._watchdog, name="companion-watchdog", daemon=True)]
-        if self.camera is not None:
-            self.camera.start()
-            self._threads.append(threading.Thread(target=self._perception_worker, name="companion-perception",
-                                                  daemon=True))
-        for t in self._threads:
-            t.start()
 
     async def _shutdown(self) -> None:
         reason = self._stop_reason or "shutdown"
@@ -206,125 +204,6 @@ class App:
         self.link.close()
         self._transition(S.DONE, reason)
 
-    async def _control_loop(self) -> None:
-        """Ticks paced by a clock thread on absolute monotonic deadlines.
-
-        asyncio's selector rounds timeouts to whole milliseconds and each wake-up costs a little,
-        so ``sleep(deadline - now)`` lets the phase walk (10.2-10.4 ms median period measured
-        here at 100 Hz).  ``time.sleep`` in a thread is precise to ~0.1 ms; it only sets an
-        Event (idempotent: a stalled loop never gets a burst of queued ticks).
-        """
-        dt = 1.0 / self.profile.controller.rate_hz
-        tick = asyncio.Event()
-        loop = self._loop
-
-        def clock() -> None:
-            t_next = time.monotonic()
-            while not self._threads_stop.is_set() and not self._stop_event.is_set():
-                t_next += dt
-                d = t_next - time.monotonic()
-                if d > 0:
-                    time.sleep(d)
-                elif d < -dt:
-                    t_next = time.monotonic()  # far behind: resync, never catch up in a burst
-                try:
-                    loop.call_soon_threadsafe(tick.set)
-                except RuntimeError:  # loop closed
-                    return
-
-        self._clock = threading.Thread(target=clock, name="companion-clock", daemon=True)
-        self._clock.start()
-        stop_wait = asyncio.ensure_future(self._stop_event.wait())
-        last = time.monotonic()
-        try:
-            while not self._stop_event.is_set() and self.state != S.DONE:
-                tick_wait = asyncio.ensure_future(tick.wait())
-                await asyncio.wait({tick_wait, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
-                if not tick_wait.done():
-                    tick_wait.cancel()
-                    break
-                tick.clear()
-                now = time.monotonic()
-                if now - last > 1.5 * dt:
-                    self.counters.overruns += 1
-                    self.counters.max_late_ms = max(self.counters.max_late_ms, (now - last - dt) * 1e3)
-                last = now
-                try:
-                    self._tick(now)
-                except Exception:  # a bug in a tick must end in a hand-back, not a crash
-                    log.exception("control tick failed")
-                    self._begin_handback("internal error in the control tick")
-                self.counters.ticks += 1
-        finally:
-            stop_wait.cancel()
-
-    # ------------------------------------------------------------------ threads
-    def _watchdog(self) -> None:
-        """Freshness of what was last SENT: catches a stalled loop, whatever stalled it."""
-        max_age = self.profile.safety.command_max_age_s
-        period = min(0.005, max_age / 10)
-        while not self._threads_stop.wait(period):
-            link = self.link
-            if not link.commanding:
-                continue
-            age = time.monotonic() - link.last_sent_t_s
-            if age <= max_age:
-                continue
-            reason = f"watchdog: no fresh command for {age * 1e3:.0f} ms (limit {max_age * 1e3:.0f} ms)"
-            link.disable_commanding()
-            # tell the loop BEFORE the (blocking) stop, so it never mistakes our own HOLD for a pilot
-            self._watchdog_reason = reason
-            if self._engaged:
-                res = link.emergency_stop()  # sending is already off; offboard stop -> HOLD
-                log.error("%s; offboard stop -> HOLD: %s", reason, res.reason)
-            else:
-                log.error("%s (not in OFFBOARD: sending stopped)", reason)
-
-    def _perception_worker(self) -> None:
-        cam, per, trk = self.camera, self.perception, self.tracker
-        while not self._threads_stop.is_set():
-            frame = cam.latest()
-            if frame is None:
-                self._threads_stop.wait(0.002)
-                continue
-            self._last_frame_t = time.monotonic()
-            self._frame = frame
-            self.counters.frames += 1
-            self._notify("on_frame", frame)
-            if per is None:
-                continue
-            mask = None
-            if trk is not None and self._selected:
-                with self._tracker_lock:
-                    mask = trk.mask_box()
-            try:
-                dets = per.process(frame, mask)
-            except Exception as e:
-                self.counters.perception_errors += 1
-                if self.counters.perception_errors <= 3:
-                    log.error("perception failed on frame %d: %s", frame.seq, e)
-                continue
-            self._dets = dets
-            self._notify("on_detections", frame, dets)
-            if trk is None:
-                continue
-            est = None
-            try:
-                with self._tracker_lock:
-                    if self._pending_point is not None:
-                        (x, y), self._pending_point = self._pending_point, None
-                        est = trk.select_point(dets, x, y)
-                        self._selected = est.state != TrackState.IDLE
-                        log.info("target selected at (%.0f, %.0f): %s", x, y, est.state.value)
-                    elif self._selected:
-                        est = trk.update(dets)
-            except Exception as e:
-                self.counters.tracker_errors += 1
-                log.error("tracker update failed: %s", e)
-            if est is not None:
-                self._estimate = est
-                self._notify("on_estimate", est)
-
     # ------------------------------------------------------------------ the tick
     def _tick(self, now: float) -> None:
         link = self.link
@@ -332,6 +211,10 @@ class App:
         if imu is not None and imu.t_s != self._last_imu_t:
             self._last_imu_t = imu.t_s
             self._notify("on_imu", imu)
+        mode = link.flight_mode
+        if mode != self._last_mode:
+            log.info("PX4 flight mode %s -> %s", self._last_mode, mode)
+            self._last_mode = mode
         self._handle_prompts()
         est = self._predict(now, imu)
         track = effective_track_state(est, self._selected)
@@ -423,7 +306,9 @@ class App:
         if mode == "OFFBOARD":
             self._seen_offboard = True
             return False
-        if self._seen_offboard:
+        # a mode change after the start was accepted (even one we polled too late to see
+        # OFFBOARD in between) is the pilot / PX4 taking over
+        if self._seen_offboard or self.link.flight_mode_h.t_s > self._engaged_t:
             self.counters.pilot_takeovers += 1
             self._yield(f"PX4 left OFFBOARD (now {mode}): the pilot / PX4 has control, yielding")
             return True

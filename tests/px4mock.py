@@ -5,16 +5,45 @@ Tests assert on what the mock received (its JSON-lines log), never on monkeypatc
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import select
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+DEPLOYED_NICE = -10  # systemd/companion@.service runs the app at Nice=-10
+
+
+def _raise_priority() -> None:
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, DEPLOYED_NICE)
+    except OSError:  # not permitted here: run at the default priority
+        pass
+
+
+@contextlib.contextmanager
+def deployed_priority():
+    """Run the calling thread (and the threads / processes it starts) at the unit's Nice=-10.
+
+    Timing bounds are the product's at the priority it is deployed with; on a host shared with
+    heavy jobs a default-priority process can lose the CPU for > 100 ms (measured here at load 9
+    on 2 cores), which the app's own watchdog then rightly treats as a stall.
+    """
+    old = os.getpriority(os.PRIO_PROCESS, 0)
+    _raise_priority()
+    try:
+        yield os.getpriority(os.PRIO_PROCESS, 0)
+    finally:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, old)
+        except OSError:
+            pass
 
 
 def free_udp_port() -> int:
@@ -31,7 +60,8 @@ class MockPx4Process:
         cmd = [sys.executable, "-m", "companion.sim.mock_px4", "--mavlink", f"udpout:127.0.0.1:{mavsdk_port}",
                "--log", str(self.log_path), "--control-port", "0", *extra]
         env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO,
+                                     preexec_fn=_raise_priority)
         r, _, _ = select.select([self.proc.stdout], [], [], 20.0)
         line = self.proc.stdout.readline() if r else ""
         if not line:

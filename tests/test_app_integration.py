@@ -21,7 +21,7 @@ from companion.app import App
 from companion.config import load_profile
 from companion.control.hover import HoverHold
 from companion.io.prompt import PointPrompt
-from px4mock import REPO, MockPx4Process, free_udp_port
+from px4mock import REPO, MockPx4Process, deployed_priority, free_udp_port
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -45,8 +45,13 @@ async def _until(pred, timeout_s: float, what: str, poll_s: float = 0.02):
 class Harness:
     """App task + mock process, started client-first (MAVSDK binds before the mock sends)."""
 
-    def __init__(self, tmp_path, command_source=None, mock_args=(), **over):
+    def __init__(self, tmp_path, command_source=None, mock_args=(), shipped_watchdog=False, **over):
         self.port = free_udp_port()
+        if not shipped_watchdog:
+            # Tests of OTHER behaviours must not fail on a host that steals the CPU for > 100 ms
+            # (measured here at load 9-11 on 2 shared cores); the watchdog tests keep the
+            # shipped 100 ms limit.
+            over.setdefault("safety.command_max_age_s", 0.5)
         self.profile = _profile(self.port, **over)
         self.source = command_source or HoverHold(self.profile.controller)
         self.app = App(self.profile, command_source=self.source, handle_signals=False)
@@ -56,6 +61,8 @@ class Harness:
         self.task = None
 
     async def __aenter__(self):
+        self._prio = deployed_priority()
+        self._prio.__enter__()  # before MAVSDK's threads exist, so they inherit it
         self.task = asyncio.ensure_future(self.app.run())
         await asyncio.sleep(0.2)
         self.mock = MockPx4Process(self.port, self.log, *self.mock_args)
@@ -76,6 +83,7 @@ class Harness:
                 pass
         if self.mock is not None:
             self.mock.stop()
+        self._prio.__exit__(None, None, None)
 
 
 def _check_setpoints(sps, prof):
@@ -89,7 +97,7 @@ def _check_setpoints(sps, prof):
 
 @pytest.mark.slow
 async def test_streams_before_offboard_rate_and_gaps(tmp_path):
-    async with Harness(tmp_path) as h:
+    async with Harness(tmp_path, shipped_watchdog=True) as h:
         await h.engage()
         t0 = time.monotonic()
         await asyncio.sleep(10.0)
@@ -183,7 +191,7 @@ class StallingSource:
 async def test_stalled_command_source_watchdog_hands_back(tmp_path):
     prof_probe = _profile(1)
     src = StallingSource(prof_probe.controller, stall_s=1.5)
-    async with Harness(tmp_path, command_source=src) as h:
+    async with Harness(tmp_path, command_source=src, shipped_watchdog=True) as h:
         await h.engage()
         await asyncio.sleep(0.3)
         src.armed = True
@@ -233,9 +241,11 @@ def test_sigterm_companion_run_holds_and_exits_0_within_2s(tmp_path):
     prof_file = tmp_path / "p.toml"
     prof_file.write_text('extends = "indoor"\nname = "sigterm-test"\n[safety]\npre_offboard_stream_s = 1.2\n')
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    app = subprocess.Popen([sys.executable, "-m", "companion", "run", "--profile", str(prof_file),
-                            "--connect", f"udpin://127.0.0.1:{port}", "--camera", "none", "--prompt", "100,100"],
-                           cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    with deployed_priority():
+        app = subprocess.Popen([sys.executable, "-m", "companion", "run", "--profile", str(prof_file),
+                                "--connect", f"udpin://127.0.0.1:{port}", "--camera", "none", "--prompt", "100,100",
+                                "--no-operator"],
+                               cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     mock = None
     try:
         time.sleep(0.5)
@@ -263,3 +273,48 @@ def test_sigterm_companion_run_holds_and_exits_0_within_2s(tmp_path):
         app.stdout.close()
         if mock is not None:
             mock.stop()
+
+
+@pytest.mark.slow
+async def test_dead_link_stops_commanding_and_px4_failsafe_is_not_masked(tmp_path):
+    async with Harness(tmp_path) as h:
+        await h.engage()
+        t_off = time.monotonic()
+        h.mock.control(cmd="link", on=False)  # a dead radio: nothing either way
+        await _until(lambda: not h.app.link.commanding, 2.0, "the app to stop commanding")
+        t_stop = time.monotonic()
+        assert t_stop - t_off <= h.profile.link.telemetry_stale_s + 0.3
+        assert h.app.counters.telemetry_stale >= 1
+        # PX4 sees no setpoint for COM_OF_LOSS_T and fails safe by itself
+        await _until(lambda: any(m["reason"] == "failsafe" for m in h.mock.mode_changes()), 5.0, "PX4's failsafe")
+        await _until(lambda: h.app.state.value == "WAITING_FOR_TARGET", 8.0, "the app to settle")
+        h.mock.control(cmd="link", on=True)
+        t_on = time.monotonic()
+        await asyncio.sleep(1.0)
+        late = [r for r in h.mock.setpoints() if r["t_s"] > t_on]
+        assert not late, f"{len(late)} setpoints (MAVSDK re-sends?) after the link came back"
+        assert h.mock.control(cmd="state")["mode"] == "HOLD"
+
+
+async def test_pilot_policy_waits_for_the_pilot(tmp_path):
+    async with Harness(tmp_path, **{"safety.offboard_request": "pilot"}) as h:
+        h.app.inbox.put(PointPrompt(10.0, 10.0))
+        await _until(lambda: h.app.state.value == "ARMED_STREAMING", 5.0, "streaming")
+        await asyncio.sleep(h.profile.safety.pre_offboard_stream_s + 0.5)
+        assert h.app.state.value == "ARMED_STREAMING" and not h.mock.mode_requests()
+        h.mock.control(cmd="pilot_mode", mode="OFFBOARD")
+        await _until(lambda: h.app.state.value == "OFFBOARD_TRACKING", 3.0, "the app to engage")
+        await asyncio.sleep(0.3)
+        assert h.mock.control(cmd="state")["mode"] == "OFFBOARD"
+        assert not h.mock.mode_requests()  # the app itself never asked for a mode
+
+
+async def test_arm_first_on_the_ground(tmp_path):
+    async with Harness(tmp_path, mock_args=("--on-ground",), **{"safety.arm": True}) as h:
+        assert not h.app.link.armed
+        await h.engage()
+        recs = h.mock.records()
+        arm = [r for r in recs if r["kind"] == "command" and r["command"] == 400]
+        off = h.mock.mode_requests("OFFBOARD")
+        assert arm and arm[0]["result"] == 0 and arm[0]["params"][0] == 1.0
+        assert arm[0]["t_s"] < off[0]["t_s"] and h.app.link.armed

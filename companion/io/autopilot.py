@@ -108,9 +108,9 @@ class AutopilotLink:
         self.attitude_q = Latest()  # mavsdk Quaternion
         self.rates = Latest()  # AngularVelocityBody
         self.imu_raw = Latest()  # Imu (HIGHRES_IMU)
-        self.flight_mode_h = Latest()  # FlightMode
-        self.armed_h = Latest()  # bool
-        self.connected_h = Latest()  # bool
+        self.flight_mode_h = Latest()  # FlightMode (polled; t_s = when it last changed)
+        self.armed_h = Latest()  # bool (polled)
+        self.connected_h = Latest()  # bool (polled)
         self._cmd_lock = threading.Lock()
         self._commanding = False
         self._closed = False
@@ -144,11 +144,11 @@ class AutopilotLink:
             tp.subscribe_attitude_quaternion(self.attitude_q.set),
             tp.subscribe_attitude_angular_velocity_body(self.rates.set),
             tp.subscribe_imu(self.imu_raw.set),
-            tp.subscribe_flight_mode(self.flight_mode_h.set),
-            tp.subscribe_armed(self.armed_h.set),
         ]
-        self.connected_h.set(True)
-        self._conn_sub = system._system.subscribe_is_connected(self.connected_h.set)
+        # Flight mode, armed and connection state are POLLED (MAVSDK's cached values): their
+        # callbacks fire on change only, and MAVSDK drops callbacks when Python lags ("a
+        # subscriber is not keeping up", seen here under load) -- a lost mode change would
+        # hide a pilot taking over.
         try:
             log.info("autopilot found on %s: %s", self.url, await system.autopilot_type())
         except Exception:  # informational only
@@ -164,18 +164,33 @@ class AutopilotLink:
                 log.warning("telemetry %s(%g Hz) failed: %s", c.__name__, rate_hz, r)
 
     # ------------------------------------------------------------------ telemetry
+    def _poll(self, holder: Latest, getter, default):
+        if self._closed or getter is None:
+            return default if holder.value is None else holder.value
+        try:
+            v = getter()
+        except Exception:  # destroyed meanwhile
+            return default if holder.value is None else holder.value
+        if v != holder.value:
+            holder.set(v)
+        return v
+
     @property
     def connected(self) -> bool:
-        return bool(self.connected_h.value) and not self._closed
+        s = self._system
+        return bool(self._poll(self.connected_h, s._system.is_connected if s is not None else None, False)) \
+            and not self._closed
 
     @property
     def flight_mode(self) -> str:
-        v = self.flight_mode_h.value
+        tp = self._tel._plugin if self._tel is not None else None
+        v = self._poll(self.flight_mode_h, tp.flight_mode if tp is not None else None, None)
         return "UNKNOWN" if v is None else getattr(v, "name", str(v))
 
     @property
     def armed(self) -> bool:
-        return bool(self.armed_h.value)
+        tp = self._tel._plugin if self._tel is not None else None
+        return bool(self._poll(self.armed_h, tp.armed if tp is not None else None, False))
 
     def telemetry_problem(self, now: float) -> str | None:
         """None when attitude and rates are fresh and finite, else why not."""
