@@ -1,0 +1,48 @@
+"""`companion run` start-up errors: a clear one-line message and exit 2, never a traceback."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from px4mock import REPO, free_udp_port
+
+
+def run(*args, timeout=120):
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.run([sys.executable, "-m", "companion", "run", "--no-operator", *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("args,words", [
+    (("--profile", "no_such_profile"), "profile file not found"),
+    (("--camera", "/no/such/video.mp4"), "camera '/no/such/video.mp4'"),
+    (("--camera", "none", "--prompt", "12"), "expected X,Y"),
+    (("--camera", "none", "--connect", "http://x"), "--connect"),
+    (("--camera", "sim"), "sim://HOST:PORT"),
+])
+def test_startup_errors_exit_2(args, words):
+    r = run(*args)
+    assert r.returncode == 2, r.stderr
+    assert words in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_no_autopilot_exit_2(tmp_path):
+    prof = tmp_path / "p.toml"
+    prof.write_text('extends = "indoor"\n[link]\nautopilot_timeout_s = 0.5\n')
+    r = run("--profile", str(prof), "--camera", "none", "--connect", f"udpin://127.0.0.1:{free_udp_port()}")
+    assert r.returncode == 2 and "no autopilot heartbeat" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_bad_weights_exit_2(tmp_path):
+    (tmp_path / "img").mkdir()
+    cv2.imwrite(str(tmp_path / "img" / "0.png"), np.zeros((544, 960, 3), np.uint8))
+    prof = tmp_path / "p.toml"
+    prof.write_text('extends = "indoor"\n[perception]\nbackend = "fastsam"\nweights_path = "missing.pt"\n')
+    r = run("--profile", str(prof), "--camera", str(tmp_path / "img"))
+    assert r.returncode == 2 and "perception" in r.stderr and "Traceback" not in r.stderr, r.stderr
