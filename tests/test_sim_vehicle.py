@@ -48,10 +48,16 @@ def test_rate_limit_and_yaw_deweighting():
     assert abs(ry[0]) < 1e-9 and abs(ry[1]) < 1e-9
 
 
-def test_hover_at_hover_thrust_holds_altitude():
-    v = make({"hover_thrust_01": 0.5, "position_ned_m": [0, 0, -1.7], "physics_dt_s": DT, "profile": None})
+@pytest.mark.parametrize("name", ["indoor", "outdoor"])
+def test_hover_at_the_profiles_hover_thrust_holds_altitude(name):
+    from companion.config import load_profile
+
+    prof = load_profile(name)
+    hover = prof.controller.hover_thrust_01
+    v = make({"position_ned_m": [0, 0, -1.7], "physics_dt_s": DT, "profile": prof})
+    assert v.hover_thrust_01 == hover and v.mass_kg == prof.controller.mass_kg
     level = np.array([1.0, 0, 0, 0])
-    zs = [v.step(DT, level, 0.5).position_ned_m[2] for _ in range(int(5.0 / DT))]
+    zs = [v.step(DT, level, hover).position_ned_m[2] for _ in range(int(5.0 / DT))]
     assert max(abs(z + 1.7) for z in zs) < 0.2
     s = v.state()
     assert s.specific_force_frd_mps2[2] == pytest.approx(-9.81, abs=0.05)

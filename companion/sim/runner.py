@@ -142,6 +142,16 @@ def sim_profile(profile, *, mav_port: int, frame_port: int, perception: str, wid
         "camera.cx_px": c.cx_px * sx, "camera.cy_px": c.cy_px * sy,
         "prompt.port": 0, "record.enabled": False,
     }
+    if (W, H) != (c.width_px, c.height_px):
+        # The controller's gains act on pixel errors: scale them so that a small frame is a speed
+        # knob only, with the same closed loop as the profile's full-size camera.
+        k = 1.0 / sx
+        cc = profile.controller
+        for name in ("kp_phi", "kd_phi", "kp_tau", "kd_tau", "kp_psi", "kd_psi"):
+            ov[f"controller.{name}"] = getattr(cc, name) * k
+            if hasattr(cc.standoff, name):
+                ov[f"controller.standoff.{name}"] = getattr(cc.standoff, name) * k
+        ov["controller.standoff.size_noise_px"] = cc.standoff.size_noise_px * sx
     if perception == "oracle":
         ov["perception.backend"] = "oracle"
         ov["perception.oracle_noise_px"] = profile.perception.oracle_noise_px * sx
