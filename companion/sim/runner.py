@@ -287,6 +287,11 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
                        extra={"requested_duration_s": duration_s, "camera_rate_hz": prof.sim.camera_rate_hz,
                               "video_frames": vid.written if vid else 0, "video_skipped": vid.skipped if vid else 0})
     (out / "report.json").write_text(json.dumps(rep, indent=2) + "\n", encoding="utf-8")
+    with open(out / "app.jsonl", "w", encoding="utf-8") as f:  # what the app did, for a closer look
+        for kind, rows in (("processed", rec.processed), ("estimate", rec.estimates), ("command", rec.commands),
+                           ("state", rec.states)):
+            for r in rows:
+                f.write(json.dumps({"kind": kind, "v": r}) + "\n")
     try:
         flight_png(out / "flight.png", series(truth_log, rec, (cam.cx_px, cam.cy_px)),
                    f"{scenario} / {profile_name} / {perception} / seed {seed}")
