@@ -186,6 +186,10 @@ def run(args: argparse.Namespace) -> int:
         except PerceptionError as e:
             print(f"companion eval: perception: {e}", file=sys.stderr)
             return 2
+        if getattr(perception, "detector", None) is not None:
+            from companion.eval.runner import CachingDetector
+
+            perception.detector = CachingDetector(perception.detector)
     for n in notes:
         print(n, file=sys.stderr)
     out = Path(args.out)
@@ -198,6 +202,8 @@ def run(args: argparse.Namespace) -> int:
             images = [seq.image(i) for i in range(len(seq))]
             decode_s = time.perf_counter() - t0
             per = results.setdefault(seq.name, {})
+            if perception is not None and hasattr(getattr(perception, "detector", None), "clear"):
+                perception.detector.clear()
             for sp in specs:
                 bar.set_description(f"{seq.name}:{sp.label}")
                 if sp.kind == "companion":

@@ -50,6 +50,79 @@ class _TruthInjector:
         return raws
 
 
+class CachingDetector:
+    """Wraps a Detector for evaluation only: the same frame is detected by several companion
+    configurations (ablation), so the live frame's feature maps are kept per frame, proposals per
+    (frame, exact prior box), and the masked copy's maps per (frame, integer mask
+    rectangle) cropped to a small window around the mask centre (the only place they are sampled).
+    Results are those of the wrapped detector.  ``key`` is set by the
+    caller before each frame (the frame index within the sequence); ``clear()`` between sequences.
+    """
+
+    CROP_PX = 96  # half-size of the kept window of the masked maps, in network-input pixels
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.name = inner.name
+        self.mask_fill_bgr = inner.mask_fill_bgr
+        self.key = None
+        self.clear()
+
+    def clear(self):
+        self._maps, self._props, self._masked = {}, {}, {}
+
+    def _live(self, img, prior):
+        k = self.key
+        # exact key: the mask box is usually the chosen proposal itself, so configurations that
+        # agree on the target share their proposals bit for bit
+        prior_r = None if prior is None else np.asarray(prior, np.float32).reshape(4)
+        pk = None if prior_r is None else prior_r.tobytes()
+        if k in self._maps and (k, pk) in self._props:
+            return self._maps[k], self._props[(k, pk)]
+        if k not in self._maps or not hasattr(self.inner, "_propose"):
+            r = self.inner.detect([img], prior_box_xywh_px=prior_r, need_boxes=[True])[0]
+            self._maps[k] = r.maps
+            props = (r.boxes_xywh_px, r.scores, r.priority, r.masks)
+        else:
+            b, sc, pri = self.inner._propose(img, prior_r)
+            props = (b, sc, pri, None)
+        self._props[(k, pk)] = props
+        return self._maps[k], props
+
+    def _masked_maps(self, img, prior):
+        from companion.perception.base import FeatureMaps
+
+        x, y, w, h = np.asarray(prior, float)
+        mk = (self.key, int(np.floor(x)), int(np.floor(y)), int(np.ceil(x + w)), int(np.ceil(y + h)))
+        if mk in self._masked:
+            return self._masked[mk]
+        fm = self.inner.maps_for([img])[0] if hasattr(self.inner, "maps_for") else \
+            self.inner.detect([img], need_boxes=[False])[0].maps
+        # keep a window around the mask centre; crop origin on a multiple of the largest stride
+        smax = max(fm.strides)
+        cx = (x + w / 2) * fm.scale_xy[0] + fm.offset_xy[0]
+        cy = (y + h / 2) * fm.scale_xy[1] + fm.offset_xy[1]
+        x0 = max(0, int((cx - self.CROP_PX) // smax) * smax)
+        y0 = max(0, int((cy - self.CROP_PX) // smax) * smax)
+        x1, y1 = int(cx + self.CROP_PX), int(cy + self.CROP_PX)
+        maps = [m[:, y0 // s: max(y0 // s + 1, -(-y1 // s)), x0 // s: max(x0 // s + 1, -(-x1 // s))].clone()
+                for m, s in zip(fm.maps, fm.strides)]
+        out = FeatureMaps(maps=maps, scale_xy=fm.scale_xy, offset_xy=(fm.offset_xy[0] - x0, fm.offset_xy[1] - y0),
+                          strides=fm.strides)
+        self._masked[mk] = out
+        return out
+
+    def detect(self, images, prior_box_xywh_px=None, need_boxes=None):
+        from companion.perception.base import RawDetections
+
+        maps, (b, sc, pri, masks) = self._live(images[0], prior_box_xywh_px)
+        out = [RawDetections(boxes_xywh_px=b, scores=sc, maps=maps, masks=masks, priority=pri)]
+        for im in images[1:]:
+            out.append(RawDetections(boxes_xywh_px=np.zeros((0, 4), np.float32), scores=np.zeros(0, np.float32),
+                                     maps=self._masked_maps(im, prior_box_xywh_px)))
+        return out
+
+
 class CompanionAdapter:
     """The product pipeline (perception + Tracker) behind the peers' init / track interface."""
 
@@ -73,6 +146,9 @@ class CompanionAdapter:
     def _process(self, image, t_s, truth, mask):
         if self.injector is not None:
             self.injector.truth = truth
+        cache = self.injector.inner if self.injector is not None else getattr(self.perception, "detector", None)
+        if isinstance(cache, CachingDetector):
+            cache.key = self.seq
         frame = Frame(t_s=t_s, seq=self.seq, image_bgr=image)
         self.seq += 1
         return self.perception.process(frame, mask)
