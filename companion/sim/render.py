@@ -25,6 +25,7 @@ from companion.frames import PinholeCamera
 from companion.sim.world import Body, Face, World
 
 NEAR_M = 0.05
+CAMERA_MIN_HEIGHT_M = 0.08
 
 
 @dataclass
@@ -93,7 +94,9 @@ class Renderer:
     # ------------------------------------------------------------------ geometry
     def _pose(self, cam_pos_ned, R_frd_to_ned):
         R_cam_to_ned = np.asarray(R_frd_to_ned, float) @ self.cam.R_cam_to_frd
-        return np.asarray(cam_pos_ned, float), R_cam_to_ned, R_cam_to_ned.T
+        c = np.array(cam_pos_ned, float)
+        c[2] = min(c[2], -CAMERA_MIN_HEIGHT_M)  # a landed (or crashed) drone's camera sits above the skids
+        return c, R_cam_to_ned, R_cam_to_ned.T
 
     def _project_face(self, f: Face, c, R_n2c):
         """Near-clipped image polygon of a face (m, 2), or None."""
