@@ -79,6 +79,33 @@ class _Observer:
             self.rec.engaged_t_s = t_s
 
 
+class _Tail:
+    """The newest ``truth`` record of the peer's ground-truth log (read incrementally)."""
+
+    def __init__(self, path: Path):
+        self.path, self.pos, self.last = path, 0, None
+
+    def poll(self):
+        try:
+            with open(self.path, "r", encoding="utf-8") as f:
+                f.seek(self.pos)
+                chunk = f.read()
+        except OSError:
+            return self.last
+        cut = chunk.rfind("\n")
+        if cut < 0:
+            return self.last
+        self.pos += len(chunk[: cut + 1].encode("utf-8"))
+        for line in reversed(chunk[:cut].splitlines()):
+            if '"kind":"truth"' in line:
+                try:
+                    self.last = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                break
+        return self.last
+
+
 class _Video:
     """track.mp4 written by a thread; frames it cannot keep up with are skipped (counted)."""
 
@@ -222,6 +249,8 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
     peer = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=peer_err, text=True, env=env)
     result = {"app_end_state": "?"}
 
+    tail = _Tail(truth_log)
+
     async def main() -> None:
         run_task = asyncio.ensure_future(app.run())
         t_last = 0.0
@@ -253,10 +282,14 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
                 t_last = now
                 snap = app.snapshot()
                 tt = f"t={now - rec.engaged_t_s:5.1f}s" if rec.engaged_t_s else f"start {now - t_wall0:4.1f}s"
-                n_in = sum(1 for p in rec.processed[-30:] if p[2] is not None)
+                tr = tail.poll()
+                phys = ""
+                if tr is not None:
+                    d = float(np.linalg.norm(np.subtract(tr["pos"], tr["target_pos"])))
+                    phys = (f"dist {d:5.1f} m alt {-tr['pos'][2]:4.1f} m speed {np.linalg.norm(tr['vel']):4.1f} m/s"
+                            + (" CRASHED" if tr["crashed"] else ""))
                 echo(f"  {tt} {snap.flight_state:<18} track {snap.track_state:<8} mode {snap.flight_mode:<9} "
-                     f"frames {len(rec.processed):5d} (target in view {n_in}/{min(30, len(rec.processed))} of the last) "
-                     f"setpoints {snap.counters.get('setpoints_sent', 0)}")
+                     f"frames {len(rec.processed):5d} {phys}")
         if rec.end_t_s is None:
             rec.end_t_s = time.monotonic()
         result["app_end_state"] = f"{app.state.value}: {app.last_reason}"
