@@ -9,7 +9,7 @@ Measures, over ``--duration`` seconds (default 60) in OFFBOARD with the HoverHol
 * start-up: ``python -m companion run --camera none --prompt X,Y`` spawned against a running mock:
   spawn -> first setpoint at the mock, spawn -> OFFBOARD, and SIGTERM -> exit.
 
-Prints one JSON object.  Usage: ``python tools/bench_link.py [--duration 60] [--startup-runs 3]``.
+Prints one JSON object.  Usage: ``python tools/bench_link.py [--duration 60] [--startup-runs 3] [--nice -10]``.
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ async def steady(duration_s: float, tmp: Path) -> dict:
         await asyncio.sleep(duration_s)
         c1, w1, n1 = time.process_time(), time.monotonic(), app.link.sent
         probe.on = False
-        end_state = app.state.value
+        end_state, end_reason = app.state.value, app.last_reason
         counters = app.snapshot().counters
         app.request_stop("bench done")
         await task
@@ -135,7 +135,8 @@ async def steady(duration_s: float, tmp: Path) -> dict:
     transit_ms = (t[idx[ok]] - sends[ok]) * 1e3
     transit_ms = transit_ms[transit_ms < 10.0]
     return {
-        "duration_s": round(w1 - w0, 2), "end_state": end_state,
+        "duration_s": round(w1 - w0, 2), "end_state": end_state, "end_reason": end_reason,
+        "watchdog_trips": counters["watchdog_trips"],
         "setpoints_received": int(len(t)), "setpoints_sent": int(n1 - n0),
         "rate_hz_median": round(float(1e3 / np.median(gaps_ms)), 2),
         "rate_hz_mean": round(float((len(t) - 1) / (t[-1] - t[0])), 2),
@@ -174,14 +175,12 @@ def startup(runs: int, tmp: Path) -> dict:
             app.send_signal(signal.SIGTERM)
             app.wait(10)
             stop.append(time.monotonic() - ts)
-            if t_first is not None:
-                first.append(t_first - t0)
-            if t_off is not None:
-                offb.append(t_off - t0)
+            first.append(None if t_first is None else t_first - t0)  # None: not within 30 s
+            offb.append(None if t_off is None else t_off - t0)
         finally:
             mock.send_signal(signal.SIGTERM)
             mock.wait(5)
-    r3 = lambda a: [round(x, 3) for x in a]  # noqa: E731
+    r3 = lambda a: [None if x is None else round(x, 3) for x in a]  # noqa: E731
     return {"runs": runs, "spawn_to_first_setpoint_s": r3(first), "spawn_to_offboard_s": r3(offb),
             "sigterm_to_exit_s": r3(stop)}
 
@@ -190,10 +189,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--startup-runs", type=int, default=3)
+    ap.add_argument("--nice", type=int, default=None, help="run app + mock at this niceness (the unit uses -10)")
     args = ap.parse_args()
+    if args.nice is not None:
+        os.setpriority(os.PRIO_PROCESS, 0, args.nice)  # children (mock, companion run) inherit it
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        out = {"host": {"cpus": os.cpu_count(), "loadavg_1m_at_start": round(os.getloadavg()[0], 2)}}
+        out = {"host": {"cpus": os.cpu_count(), "loadavg_1m_at_start": round(os.getloadavg()[0], 2),
+                        "nice": os.getpriority(os.PRIO_PROCESS, 0)}}
         out["steady"] = asyncio.run(steady(args.duration, tmp))
         if args.startup_runs > 0:
             out["startup"] = startup(args.startup_runs, tmp)
