@@ -227,7 +227,7 @@ class RecordConfig(_Section):
     frame_every: Annotated[int, Field(ge=1)] = 1  # keep every n-th processed frame
     jpeg_quality: Annotated[int, Field(ge=10, le=100)] = 90
     rotate_mb: Annotated[float, Field(gt=0.0)] = 256.0
-    image_format: Literal["jpg", "png"] = "jpg"  # png: lossless, so a replay sees the exact pixels
+    image_format: Literal["jpg", "bmp", "png"] = "jpg"  # bmp / png: lossless, a replay sees the exact pixels
     fsync_interval_s: Annotated[float, Field(gt=0.0, le=10.0)] = 0.5  # a power cut loses at most this
     max_pending_frames: Annotated[int, Field(ge=1, le=10000)] = 30  # more queued images: drop (counted)
 
