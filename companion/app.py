@@ -178,13 +178,13 @@ class App(AppWorkers):
         reason = self._stop_reason or "shutdown"
         if self._handback_task is not None and not self._handback_task.done():
             try:
-                await asyncio.wait_for(asyncio.shield(self._handback_task), 1.0)
+                await asyncio.wait_for(asyncio.shield(self._handback_task), 0.5)
             except (asyncio.TimeoutError, Exception):
                 pass
         if self._engaged:
             self.link.disable_commanding()
             self._transition(S.HANDING_BACK, f"{reason}: offboard stop -> HOLD")
-            res = await self.link.stop_offboard(timeout_s=1.0)
+            res = await self.link.stop_offboard(timeout_s=0.8)  # SIGTERM -> exit within 2 s, even on a dead link
             self._engaged = False
             if not res.ok:
                 self.counters.handback_failures += 1

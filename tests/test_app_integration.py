@@ -132,8 +132,12 @@ async def test_offboard_refused_is_reported_and_safe(tmp_path):
         h.mock.control(cmd="refuse_offboard", on=True)
         states = []
         h.app.add_observer(type("O", (), {"on_state": lambda self, o, n, r, t: states.append((o, n, r))})())
+        n0, t0 = h.app.link.attitude_q.count, time.monotonic()
         h.app.inbox.put(PointPrompt(10.0, 10.0))
         await _until(lambda: h.app.counters.offboard_refused == 1, 10.0, "the refusal")
+        # the link raised the attitude stream to link.telemetry_rate_hz (MAV_CMD 511 honoured)
+        att_hz = (h.app.link.attitude_q.count - n0) / (time.monotonic() - t0)
+        assert att_hz >= 0.6 * h.profile.link.telemetry_rate_hz, att_hz
         assert h.app.state.value == "WAITING_FOR_TARGET"
         assert any("refused" in r and n == "WAITING_FOR_TARGET" for o, n, r in states), states
         sent = h.app.link.sent
@@ -236,7 +240,8 @@ async def test_no_autopilot_is_a_clear_error_exit_2(tmp_path, caplog):
 
 
 @pytest.mark.slow
-def test_sigterm_companion_run_holds_and_exits_0_within_2s(tmp_path):
+@pytest.mark.parametrize("link_alive", [True, False], ids=["link-up", "link-dead"])
+def test_sigterm_companion_run_holds_and_exits_0_within_2s(tmp_path, link_alive):
     port = free_udp_port()
     prof_file = tmp_path / "p.toml"
     prof_file.write_text('extends = "indoor"\nname = "sigterm-test"\n[safety]\npre_offboard_stream_s = 1.2\n')
@@ -255,6 +260,9 @@ def test_sigterm_companion_run_holds_and_exits_0_within_2s(tmp_path):
             assert app.poll() is None, app.stdout.read()
             time.sleep(0.05)
         assert mock.control(cmd="state")["mode"] == "OFFBOARD"
+        if not link_alive:
+            mock.control(cmd="link", on=False)
+            time.sleep(0.3)  # the app notices the stale telemetry and starts a hand-back that cannot land
         t_sig = time.monotonic()
         app.send_signal(signal.SIGTERM)
         rc = app.wait(5.0)
@@ -262,6 +270,13 @@ def test_sigterm_companion_run_holds_and_exits_0_within_2s(tmp_path):
         out = app.stdout.read()
         assert rc == 0, out
         assert dt <= 2.0, f"exit took {dt:.2f} s"
+        if not link_alive:  # nothing can reach PX4: its own offboard-loss failsafe must take over
+            t_end = time.monotonic() + 5.0
+            while time.monotonic() < t_end and not any(m["reason"] == "failsafe" for m in mock.mode_changes()):
+                time.sleep(0.05)
+            assert any(m["reason"] == "failsafe" for m in mock.mode_changes())
+            print(f"SIGTERM on a dead link -> exit {dt * 1e3:.0f} ms")
+            return
         holds = [r for r in mock.mode_requests("HOLD") if r["t_s"] >= t_sig]
         assert holds and holds[0]["result"] == 0, out
         assert mock.control(cmd="state")["mode"] == "HOLD"
