@@ -223,3 +223,20 @@ def test_real_app_in_the_simulator_recorded_killed_and_replayed(tmp_path, sig):
     assert res["predicts"] > 100 and res["predict_max_abs_px"] < 1e-6
     m = score(res)
     assert m["agreement"]["state_agreement"] == 1.0 and m["replay_vs_truth"]["frames"] == res["replayed"]
+
+
+@pytest.mark.slow
+def test_lossless_recording_of_the_embedded_detector_replays_exactly(tmp_path):
+    """bmp frames: the weight-free detector sees the same pixels again, so the replayed boxes are the
+    live ones exactly (JPEG frames change MSER's proposals: about 0.75 mean IoU measured here)."""
+    rec_dir = tmp_path / "rec"
+    r = subprocess.run([sys.executable, str(DRIVER), str(rec_dir), "--frames", "20", "--backend", "embedded",
+                        "--image-format", "bmp"], capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = replay_recording(load_recording(rec_dir))
+    assert res["replayed"] == 20 and res["perception"] == "embedded"
+    tracked = [r for r in res["rows"] if r["live_state"] == "tracking"]
+    assert len(tracked) >= 10
+    for r in res["rows"]:
+        assert r["replay_state"] == r["live_state"]
+        np.testing.assert_allclose(r["replay_box"], r["live_box"], atol=1e-6)

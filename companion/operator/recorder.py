@@ -10,7 +10,10 @@ Layout of a recording directory::
                            argv; rewritten at close
     events-00000.jsonl     one JSON object per line, in the order the app produced them;
     events-00001.jsonl     a new segment past record.rotate_mb
-    frames/00000042.jpg    the image of processed frame 42 (every record.frame_every-th; .png if lossless)
+    frames/00000042.jpg    the image of processed frame 42 (every record.frame_every-th); record.image_format:
+                           jpg (default, ~7 ms and ~100 kB per 960x544 frame here), bmp (lossless, raw:
+                           ~1.5 ms, 1.5 MB: what an exact replay of a pixel-based detector needs), png
+                           (lossless, compressed, ~90 ms: only for low frame rates)
 
 Event lines (``k`` = kind; times ``t`` are the app's ``time.monotonic()`` seconds, boxes xywh px)::
 
@@ -236,7 +239,8 @@ class Recorder:
 
         ext = self.cfg.image_format
         rel = f"frames/{int(frame.seq):08d}.{ext}"
-        params = [int(cv2.IMWRITE_JPEG_QUALITY), self.cfg.jpeg_quality] if ext == "jpg" else [int(cv2.IMWRITE_PNG_COMPRESSION), 1]
+        params = {"jpg": [int(cv2.IMWRITE_JPEG_QUALITY), self.cfg.jpeg_quality],
+                  "png": [int(cv2.IMWRITE_PNG_COMPRESSION), 1]}.get(ext, [])
         ok, buf = cv2.imencode("." + ext, np.ascontiguousarray(frame.image_bgr), params)
         if not ok:
             return None
