@@ -219,6 +219,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frame-port", type=int, default=0)
     p.add_argument("--truth-log", default=None)
     p.add_argument("--camera-rate", type=float, default=None, help="Hz (default: the profile's sim.camera_rate_hz)")
+    p.add_argument("--start-ned", default=None, metavar="N,E,D",
+                   help="drone start position, m (default: the scenario's)")
+    p.add_argument("--start-immediately", action="store_true",
+                   help="scenario time starts now, not at the first OFFBOARD")
     p.add_argument("--priority", type=int, default=-5,
                    help="nice value of the mock (physics + telemetry), default -5 where permitted: a real "
                         "autopilot never stalls, so a busy host must not make the simulated one stall")
@@ -234,6 +238,12 @@ def main(argv: list[str] | None = None) -> int:
         seed = int(rest[rest.index("--seed") + 1])
     world = scenarios.build(args.scenario, seed)
     start = [float(x) for x in world.drone_start_ned_m]
+    if args.start_ned:
+        try:
+            start = [float(x) for x in args.start_ned.split(",")]
+            assert len(start) == 3
+        except (ValueError, AssertionError):
+            raise SystemExit(f"peer: --start-ned {args.start_ned!r}: expected N,E,D in metres") from None
     ext = ["--vehicle", "companion.sim.rotorpy_vehicle:make",
            "--vehicle-opt", f"position_ned_m={json.dumps(start)}",
            "--vehicle-opt", f"yaw_rad={world.drone_start_yaw_rad}",
@@ -245,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
         ext += ["--ext-opt", f"truth_log={args.truth_log}"]
     if args.camera_rate:
         ext += ["--ext-opt", f"camera_rate_hz={args.camera_rate}"]
+    if args.start_immediately:
+        ext += ["--ext-opt", "start_immediately=true"]
     return mock_px4.main(rest + ext)
 
 
