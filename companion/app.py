@@ -278,13 +278,19 @@ class App(AppWorkers):
         trk = self.tracker
         if trk is None or not self._selected:
             return None if trk is None else self._estimate
+        # Never wait on a long tracker.update in the perception thread: reuse the last estimate
+        # (the controller extrapolates with its own dt) and count it.
+        if not self._tracker_lock.acquire(timeout=0.002):
+            self.counters.predict_skipped += 1
+            return self._estimate
         try:
-            with self._tracker_lock:
-                est = trk.predict(now, None if imu is None else np.asarray(imu.gyro_frd_radps))
+            est = trk.predict(now, None if imu is None else np.asarray(imu.gyro_frd_radps))
         except Exception as e:
             self.counters.tracker_errors += 1
             log.error("tracker predict failed: %s", e)
             return self._estimate
+        finally:
+            self._tracker_lock.release()
         self._estimate = est
         self._notify("on_estimate", est)
         return est
@@ -359,8 +365,10 @@ class App(AppWorkers):
                 with self._tracker_lock:
                     self._pending_point = (p.x_px, p.y_px)
             elif isinstance(p, BoxPrompt):
+                frame = self._frame
                 with self._tracker_lock:
-                    est = self.tracker.select_box(np.asarray(p.box_xywh_px, float), self._dets)
+                    est = self.tracker.select_box(np.asarray(p.box_xywh_px, float), self._dets,
+                                                  **self._image_kw(self.tracker.select_box, frame))
                 self._selected = est.state != TrackState.IDLE
                 self._estimate = est
 

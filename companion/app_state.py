@@ -57,6 +57,7 @@ class Counters:
     frames_dropped: int = 0
     perception_errors: int = 0
     tracker_errors: int = 0
+    predict_skipped: int = 0  # tracker busy in update: the last estimate reused
     prompts: int = 0
     arm_failures: int = 0
 

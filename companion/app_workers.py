@@ -14,6 +14,7 @@ A mixin of :class:`companion.app.App` (split out to keep each module small).  Wh
 from __future__ import annotations
 
 import asyncio
+import inspect
 import logging
 import threading
 import time
@@ -26,6 +27,17 @@ S = FlightState
 
 
 class AppWorkers:
+    @staticmethod
+    def _image_kw(method, frame) -> dict:
+        """``{"image_bgr": ...}`` when the tracker method takes the frame (its template layer), else {}."""
+        if frame is None:
+            return {}
+        try:
+            takes = "image_bgr" in inspect.signature(method).parameters
+        except (TypeError, ValueError):
+            takes = False
+        return {"image_bgr": frame.image_bgr} if takes else {}
+
     def _start_threads(self) -> None:
         self._threads = [threading.Thread(target=self._watchdog, name="companion-watchdog", daemon=True)]
         if self.camera is not None:
@@ -142,11 +154,11 @@ class AppWorkers:
                 with self._tracker_lock:
                     if self._pending_point is not None:
                         (x, y), self._pending_point = self._pending_point, None
-                        est = trk.select_point(dets, x, y)
+                        est = trk.select_point(dets, x, y, **self._image_kw(trk.select_point, frame))
                         self._selected = est.state != TrackState.IDLE
                         log.info("target selected at (%.0f, %.0f): %s", x, y, est.state.value)
                     elif self._selected:
-                        est = trk.update(dets)
+                        est = trk.update(dets, **self._image_kw(trk.update, frame))
             except Exception as e:
                 self.counters.tracker_errors += 1
                 log.error("tracker update failed: %s", e)
