@@ -55,11 +55,11 @@ def render_main(cfg: dict, shared, stop, port_q, parent_pid: int) -> None:
         os.setpriority(os.PRIO_PROCESS, 0, int(cfg.get("nice", 2)))  # absolute: the mock may run raised
     except OSError:
         pass
+    server = FrameServer("127.0.0.1", cfg["frame_port"])  # first: the mock need not wait for the world
+    port_q.put(server.port)
     world = scenarios.build(cfg["scenario"], cfg["seed"])
     cam = PinholeCamera(cfg["fx"], cfg["fy"], cfg["cx"], cfg["cy"], cfg["width"], cfg["height"], cfg["mount_pitch_deg"])
     renderer = Renderer(world, cam, seed=cfg["seed"], noise_std=cfg["noise_std"], exposure_s=cfg["exposure_s"])
-    server = FrameServer("127.0.0.1", cfg["frame_port"])
-    port_q.put(server.port)
     log = open(cfg["truth_log"], "a", buffering=1, encoding="utf-8") if cfg.get("truth_log") else None
     period = 1.0 / cfg["rate_hz"]
     nxt = time.monotonic()

@@ -168,6 +168,8 @@ def sim_profile(profile, *, mav_port: int, frame_port: int, perception: str, wid
         "camera.width_px": W, "camera.height_px": H, "camera.fx_px": c.fx_px * sx, "camera.fy_px": c.fy_px * sy,
         "camera.cx_px": c.cx_px * sx, "camera.cy_px": c.cy_px * sy,
         "prompt.port": 0, "record.enabled": False,
+        # the peer's start-up (rotorpy, the world's textures) can take many seconds on a busy host
+        "link.autopilot_timeout_s": max(profile.link.autopilot_timeout_s, 60.0),
     }
     if (W, H) != (c.width_px, c.height_px):
         # The controller's gains act on pixel errors: scale them so that a small frame is a speed
@@ -213,7 +215,7 @@ def _build_app(profile, inbox, observers):
 
 def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed: int = 0, out_dir="sim_out",
             perception: str = "pipeline", video: bool = True, width: int | None = None, height: int | None = None,
-            engage_timeout_s: float = 30.0, echo=print) -> dict:
+            engage_timeout_s: float = 45.0, echo=print) -> dict:
     from companion.config import load_profile, profile_to_toml
     from companion.io.prompt import PointPrompt, PromptInbox
     from companion.sim import scenarios
@@ -250,6 +252,7 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
     result = {"app_end_state": "?"}
 
     tail = _Tail(truth_log)
+    peer_gone: list = []
 
     async def main() -> None:
         run_task = asyncio.ensure_future(app.run())
@@ -258,7 +261,14 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
         while not run_task.done():
             await asyncio.sleep(0.05)
             now = time.monotonic()
-            if peer.poll() is not None:
+            if peer.poll() is not None and not peer_gone:
+                peer_gone.append(peer.returncode)
+                echo(f"  the simulator peer exited (code {peer.returncode}); its log {out / 'peer.log'} ends:")
+                try:
+                    for line in (out / "peer.log").read_text(encoding="utf-8").splitlines()[-8:]:
+                        echo(f"    {line}")
+                except OSError:
+                    pass
                 app.request_stop("simulator peer exited")
             # click once; again every 2 s while nothing got selected (before the first engagement only:
             # after a loss the app must cope by itself)

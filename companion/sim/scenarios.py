@@ -48,7 +48,8 @@ def person_body(name: str, seed: int, path: Path, role: str, textures: dict, shi
 
 def _park(seed: int, name: str, description: str) -> World:
     rng = np.random.default_rng(seed)
-    textures = {"grass": tx.grass(seed), "grass_far": tx.blurred(tx.grass(seed), 4),
+    g = tx.grass(seed)
+    textures = {"grass": g, "grass_far": tx.blurred(g, 4),
                 "treeline": tx.treeline(seed + 11, sky_bgr=(235, 200, 150))}
     ring = []
     n, R, hgt = 12, 120.0, 18.0
@@ -91,7 +92,8 @@ def corridor(seed: int) -> World:
     rng = np.random.default_rng(seed)
     L, Wd, Hc = 16.0, 2.8, 2.8  # corridor length ahead, width, height
     x_back = -4.0
-    textures = {"floor": tx.floor_tiles(seed), "floor_far": tx.blurred(tx.floor_tiles(seed), 4)}
+    fl = tx.floor_tiles(seed)
+    textures = {"floor": fl, "floor_far": tx.blurred(fl, 4)}
     wall_ppm = 24.0
     length = L - x_back
     n = tx._smooth_noise(np.random.default_rng(seed + 1), int(Hc * wall_ppm), int(length * wall_ppm), (2, 8, 32), (0.4, 0.3, 0.3))

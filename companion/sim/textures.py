@@ -114,12 +114,10 @@ def treeline(seed: int, w: int = 2048, h: int = 256, sky_bgr=(230, 210, 185)) ->
     rng = np.random.default_rng(seed)
     img = np.empty((h, w, 3), np.float32)
     img[:] = sky_bgr
-    xs = np.arange(w)
     top = (0.35 + 0.25 * _smooth_noise(rng, 1, w, (8, 64), (0.6, 0.4))[0]) * h
-    for x in xs:
-        img[int(top[x]):, x] = (40, 85, 55)
+    mask = np.arange(h)[:, None] >= top.astype(int)[None, :]
+    img[mask] = (40, 85, 55)
     n = _smooth_noise(rng, h, w, (2, 6, 24), (0.4, 0.4, 0.2))
-    mask = np.arange(h)[:, None] >= top[None, :]
     img[mask] *= (0.6 + 0.8 * n[mask])[..., None]
     for _ in range(6):  # buildings
         x0 = int(rng.integers(0, w - 120))
