@@ -4,7 +4,8 @@
 references to the newest messages (a few attribute writes under a lock: they never block the app's
 loop).  A daemon thread draws the annotations — every detection box in white, the tracker's target
 box in red (solid while tracking, thin while coasting, none when lost / idle), a status line — and
-encodes a JPEG at most ``max_fps`` times a second, and only while someone watches.  The newest JPEG
+encodes a JPEG at most ``max_fps`` times a second, and only while someone watches, at nice +10
+so that on a busy CPU the control loop runs first.  The newest JPEG
 replaces the previous one; a slow viewer simply misses frames, nothing queues.
 
 Boxes are ``_xywh_px`` in pixels of the full camera frame (messages.py); the JPEG keeps the frame's
@@ -24,6 +25,17 @@ from companion.messages import AttitudeThrust, Detections, Frame, ImuSample, Tar
 
 WHITE = (255, 255, 255)
 RED = (0, 0, 255)  # BGR
+
+
+def lower_thread_priority(nice: int = 10) -> None:
+    """Make the calling thread yield the CPU to the app's control loop (Linux threads have their
+    own nice value); a no-op where that is not possible."""
+    import os
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except (AttributeError, OSError):
+        pass
 
 
 def annotate(image_bgr: np.ndarray, detections: Detections | None, estimate: TargetEstimate | None,
@@ -134,6 +146,7 @@ class LiveView:
         return frame, None
 
     def _run(self) -> None:
+        lower_thread_priority()
         import cv2
 
         period = 1.0 / self.max_fps

@@ -1,8 +1,8 @@
 """Flight recorder: every message the app handles, on disk, for `companion replay`.
 
 :class:`Recorder` is an :class:`~companion.protocols.AppObserver`.  Its ``on_*`` methods put a
-reference to the (frozen) message on a bounded queue and return; a writer thread serialises,
-encodes images and writes.  Nothing on the app's loop waits for the disk.
+reference to the (frozen) message on a bounded queue and return; a writer thread (at nice +10, so
+the control loop runs first on a busy CPU) serialises, encodes images and writes.  Nothing on the app's loop waits for the disk.
 
 Layout of a recording directory::
 
@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from companion.messages import AttitudeThrust, Detections, Frame, ImuSample, TargetEstimate
+from companion.operator.liveview import lower_thread_priority
 
 log = logging.getLogger(__name__)
 FORMAT = "companion-recording/1"
@@ -279,6 +280,7 @@ class Recorder:
         return _f(item[1])  # a plain dict event: made JSON-safe here, off the app's threads
 
     def _run(self) -> None:
+        lower_thread_priority()
         limit = int(self.cfg.rotate_mb * 1024 * 1024)
         stop = False
         while not stop:
