@@ -150,6 +150,10 @@ def test_frame_link_newest_only_and_end_on_disconnect():
     assert f.image_bgr.shape == (20, 30, 3) and int(f.image_bgr[0, 0, 0]) == 4
     assert cli.latest() is None
     assert cli.dropped + srv.dropped >= 1  # older frames never queued up
+    deadline = time.monotonic() + 5
+    while srv.consumed_seq() != 4 and time.monotonic() < deadline:  # the ack of what latest() handed out
+        time.sleep(0.01)
+    assert srv.consumed_seq() == 4
     srv.close()
     deadline = time.monotonic() + 5
     while not cli.ended and time.monotonic() < deadline:

@@ -19,6 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--perception", choices=("pipeline", "oracle"), default="pipeline",
                    help="pipeline: the real detector + tracker; oracle: the true box + the profile's noise")
     p.add_argument("--no-video", action="store_true", help="skip track.mp4")
+    p.add_argument("--render", choices=("demand", "all"), default="demand",
+                   help="demand (default): skip camera ticks while the app has not taken the last frame "
+                        "(saves the CPU its perception needs); all: render every tick of sim.camera_rate_hz")
     p.add_argument("--width", type=int, default=None, help="frame width (intrinsics scaled; default the profile's)")
     p.add_argument("--height", type=int, default=None, help="frame height")
     p.set_defaults(func=run)
@@ -39,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or f"sim_out/{args.scenario}"
     try:
         rep = run_sim(profile, args.scenario, duration_s=args.duration, seed=args.seed, out_dir=out,
-                      perception=args.perception, video=not args.no_video, width=args.width, height=args.height)
+                      perception=args.perception, video=not args.no_video, width=args.width, height=args.height,
+                      render=args.render)
     except ProfileError as e:
         print("\n".join(e.lines()))
         return 2

@@ -8,6 +8,8 @@ bytes (height x width x 3, uint8).
 * :class:`FrameServer` (simulator side): accepts any number of clients; ``publish`` never blocks:
   each client has a one-frame slot and its own sender thread, a frame not yet sent when the next
   one comes is dropped (``dropped`` counts them per server).
+* The client acks (``<I`` seq) each frame ``latest()`` hands out; ``FrameServer.consumed_seq()``
+  lets the simulator skip rendering frames nobody would take (its ``demand`` mode).
 * :class:`SimCameraClient` (app side) implements :class:`companion.protocols.CameraSource`:
   a reader thread keeps only the newest frame; ``dropped`` counts frames overwritten before
   ``latest()`` took them; ``ended`` turns True when the connection closes or cannot be made.
@@ -28,6 +30,7 @@ from companion.messages import Frame
 log = logging.getLogger(__name__)
 
 HEADER = struct.Struct("<4sIdII4fBI")
+ACK = struct.Struct("<I")  # client -> server: seq of the frame latest() handed out
 MAGIC = b"CSF1"
 
 
@@ -43,8 +46,21 @@ class _Client:
         self.cv = threading.Condition()
         self.slot: tuple[bytes, memoryview] | None = None
         self.alive = True
+        self.consumed_seq = -1  # the newest frame the client's owner took (acks from the client)
         self.thread = threading.Thread(target=self._run, name="frame-sender", daemon=True)
         self.thread.start()
+        self.ack_thread = threading.Thread(target=self._acks, name="frame-acks", daemon=True)
+        self.ack_thread.start()
+
+    def _acks(self) -> None:
+        try:
+            while self.alive:
+                b = _recv_exact(self.sock, ACK.size)
+                if b is None:
+                    break
+                self.consumed_seq = max(self.consumed_seq, ACK.unpack(b)[0])
+        except OSError:
+            pass
 
     def put(self, header: bytes, payload: memoryview) -> None:
         with self.cv:
@@ -108,6 +124,12 @@ class FrameServer:
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             with self._lock:
                 self.clients.append(_Client(s, self))
+
+    def consumed_seq(self) -> int | None:
+        """The newest frame seq any client's owner took, or None without clients."""
+        with self._lock:
+            alive = [c for c in self.clients if c.alive]
+            return max(c.consumed_seq for c in alive) if alive else None
 
     @property
     def n_clients(self) -> int:
@@ -225,7 +247,12 @@ class SimCameraClient:
     def latest(self) -> Frame | None:
         with self._lock:
             f, self._newest = self._newest, None
-            return f
+        if f is not None and self._sock is not None:
+            try:  # tell the simulator this frame was taken (it may skip rendering frames nobody takes)
+                self._sock.send(ACK.pack(f.seq & 0xFFFFFFFF), socket.MSG_DONTWAIT)
+            except OSError:
+                pass
+        return f
 
     def close(self) -> None:
         self._stop.set()

@@ -64,7 +64,10 @@ def render_main(cfg: dict, shared, stop, port_q, parent_pid: int) -> None:
     period = 1.0 / cfg["rate_hz"]
     nxt = time.monotonic()
     last_stats = nxt
-    seq = late = 0
+    seq = late = not_rendered = 0
+    demand = cfg.get("render_mode", "demand") == "demand"
+    max_wait = 3.0 * period  # demand mode still renders when the pending frame is this old
+    last_pub = 0.0
     render_ms: list[float] = []
     r2 = (lambda b: None if b is None else [round(float(x), 2) for x in b])
     try:
@@ -84,11 +87,19 @@ def render_main(cfg: dict, shared, stop, port_q, parent_pid: int) -> None:
                 v = np.array(shared[:], float)
             if v[0] < 0.5:
                 continue
+            if demand and seq > 0:
+                # demand mode: while the app has not taken the last frame (and it is fresh enough),
+                # rendering another one would only burn the CPU the app's perception needs.
+                consumed = server.consumed_seq()
+                if consumed is None or (consumed < seq - 1 and now - last_pub < max_wait):
+                    not_rendered += 1
+                    continue
             tw, pos, q, omega = v[2], v[3:6], v[6:10], v[10:13]
             t0 = time.monotonic()
             res = renderer.render(tw, pos, quat_to_rot(q), omega, seq=seq)
             ms = (time.monotonic() - t0) * 1000.0
             server.publish(seq, t0, res.image_bgr, res.truth_box_xywh_px)
+            last_pub = t0
             if log is not None:
                 log.write(json.dumps({"kind": "frame", "seq": seq, "t_s": t0, "t_world": tw,
                                       "truth": r2(res.truth_box_xywh_px), "in_image": r2(res.in_image_box_xywh_px),
@@ -99,6 +110,7 @@ def render_main(cfg: dict, shared, stop, port_q, parent_pid: int) -> None:
             if t0 - last_stats >= 1.0 and log is not None:
                 last_stats = t0
                 log.write(json.dumps({"kind": "render_stats", "t_s": t0, "frames": seq, "late": late,
+                                      "not_rendered": not_rendered, "mode": "demand" if demand else "all",
                                       "dropped": server.dropped, "clients": server.n_clients,
                                       "render_ms_mean": round(float(np.mean(render_ms[-60:])), 2)}) + "\n")
     finally:
@@ -137,7 +149,7 @@ class SimCamera:
                "mount_pitch_deg": profile.sim.camera_mount_pitch_deg, "rate_hz": self.rate_hz,
                "noise_std": float(options.get("noise_std", 2.0)), "exposure_s": float(options.get("exposure_s", 0.008)),
                "frame_port": int(options.get("frame_port", 0)), "truth_log": path,
-               "nice": int(options.get("render_nice", 2))}
+               "nice": int(options.get("render_nice", 2)), "render_mode": str(options.get("render_mode", "demand"))}
         ctx = mp.get_context("spawn")
         self._shared = ctx.Array("d", _N_SHARED, lock=True)
         self._stop = ctx.Event()
@@ -221,6 +233,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--camera-rate", type=float, default=None, help="Hz (default: the profile's sim.camera_rate_hz)")
     p.add_argument("--start-ned", default=None, metavar="N,E,D",
                    help="drone start position, m (default: the scenario's)")
+    p.add_argument("--render", choices=("demand", "all"), default="demand",
+                   help="demand (default): skip camera ticks while the app has not taken the last frame (it "
+                        "still renders when that frame is 3 ticks old); all: render every tick")
     p.add_argument("--start-immediately", action="store_true",
                    help="scenario time starts now, not at the first OFFBOARD")
     p.add_argument("--priority", type=int, default=-5,
@@ -257,6 +272,7 @@ def main(argv: list[str] | None = None) -> int:
         ext += ["--ext-opt", f"camera_rate_hz={args.camera_rate}"]
     if args.start_immediately:
         ext += ["--ext-opt", "start_immediately=true"]
+    ext += ["--ext-opt", f"render_mode={args.render}"]
     return mock_px4.main(rest + ext)
 
 

@@ -152,6 +152,8 @@ def build_report(*, scenario: str, profile: str, seed: int, px4_log, truth_log, 
         "frames_processed": len(rec.processed), "frames_dropped": int(rec.frames_dropped),
         "render_ms_mean": stats[-1]["render_ms_mean"] if stats else None,
         "render_late_ticks": stats[-1]["late"] if stats else None,
+        "render_mode": stats[-1].get("mode") if stats else None,
+        "frames_not_rendered": stats[-1].get("not_rendered") if stats else None,  # demand mode: ticks skipped
         "camera_wh_px": list(camera_wh), "wall_time_s": round(float(wall_time_s), 2),
         "git_commit": git_commit(),
     }

@@ -215,7 +215,7 @@ def _build_app(profile, inbox, observers):
 
 def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed: int = 0, out_dir="sim_out",
             perception: str = "pipeline", video: bool = True, width: int | None = None, height: int | None = None,
-            engage_timeout_s: float = 45.0, echo=print) -> dict:
+            engage_timeout_s: float = 45.0, render: str = "demand", echo=print) -> dict:
     from companion.config import load_profile, profile_to_toml
     from companion.io.prompt import PointPrompt, PromptInbox
     from companion.sim import scenarios
@@ -241,12 +241,12 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
     app = _build_app(prof, inbox, [obs])
     echo(f"companion sim: scenario {scenario} (seed {seed}), profile {profile_name}, perception {perception}, "
          f"camera {prof.camera.width_px}x{prof.camera.height_px} rendered at {prof.sim.camera_rate_hz:g} Hz "
-         f"(sim.camera_rate_hz; the renderer does not keep up with 60 Hz at 544x960 on a 2-core machine), "
-         f"flight {duration_s:g} s after OFFBOARD")
+         f"(sim.camera_rate_hz: below the camera's 60 Hz, as the renderer and the app share 2 cores here), "
+         f"flight {duration_s:g} s after OFFBOARD; render mode {render}")
     env = dict(os.environ)
     cmd = [sys.executable, "-m", "companion.sim.peer", "--scenario", scenario, "--seed", str(seed),
            "--profile", str(prof_path), "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--log", str(px4_log),
-           "--frame-port", str(frame_port), "--truth-log", str(truth_log)]
+           "--frame-port", str(frame_port), "--truth-log", str(truth_log), "--render", render]
     peer_err = open(out / "peer.log", "w", encoding="utf-8")
     peer = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=peer_err, text=True, env=env)
     result = {"app_end_state": "?"}
