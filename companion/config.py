@@ -152,6 +152,7 @@ class StandoffConfig(_Section):
     kd_phi: NonNeg = 0.008
     kp_tau: NonNeg = 0.012
     kd_tau: NonNeg = 0.01
+    accel_filter_s: NonNeg = 0.3  # low-pass on the stand-off push (pitch jitter from a noisy growth rate)
     view_margin_deg: NonNeg = 3.0  # forward push bounded so the pitch keeps the whole box this far inside the view
 
 
