@@ -10,7 +10,8 @@ Loop (all in PX4 frames: world NED, body FRD):
   20 ms first-order rate response — the same structure as PX4 (px4.md), 5 ms physics steps;
 * target: a box (w x w x h, on the ground) moving on the scenario's path;
 * camera: companion.frames.PinholeCamera from the profile, the box's 8 corners projected at the
-  camera rate, Gaussian pixel noise, one frame of latency; the single true box is the detection;
+  camera rate, Gaussian pixel noise, delivered after a latency (default one frame); the single
+  true box is the detection;
 * tracker: the real companion.tracking.Tracker (EKF predicted at IMU rate with the gyro, updated per
   frame), or ``--tracker hold`` (the last box, held);
 * controller: companion.control.VisualController at the profile's rate, its command through
@@ -136,7 +137,8 @@ def target_corners(sc: Scenario, t: float) -> np.ndarray:
 # --------------------------------------------------------------------------- run
 def run(scenario: str = "park-run", profile=None, mode: str | None = None, tracker: str = "real",
         duration_s: float | None = None, noise_px: float = 2.0, seed: int = 0, drag_per_s: float = 0.35,
-        overrides: dict | None = None, log_every: int = 0) -> dict:
+        overrides: dict | None = None, log_every: int = 0, camera_hz: float | None = None,
+        latency_s: float | None = None) -> dict:
     sc = SCENARIOS[scenario]
     prof = load_profile(profile or sc.profile)
     if overrides:
@@ -150,7 +152,8 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
     rng = np.random.default_rng(seed)
     quad = Quad(sc.drone_p0_ned, sc.drone_yaw0, cc.mass_kg, cc.hover_thrust_01, drag_per_s)
     dur = duration_s or sc.duration_s
-    dt_phys, dt_ctrl, dt_cam = 0.005, 1.0 / cc.rate_hz, 1.0 / prof.sim.camera_rate_hz
+    dt_phys, dt_ctrl, dt_cam = 0.005, 1.0 / cc.rate_hz, 1.0 / (camera_hz or prof.sim.camera_rate_hz)
+    latency = dt_cam if latency_s is None else latency_s
 
     def true_box(t):
         uv = cam.project_ned(target_corners(sc, t), quad.p, quat_to_rot(quad.q))
@@ -172,7 +175,7 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
         trk = Tracker(prof.tracker, cam)
         trk.select_box(box0, Detections(0.0, 0, (W, H), box0[None].astype(np.float32), np.ones(1, np.float32)))
     held = {"box": box0, "t": 0.0, "seq": 0}
-    pending = None  # (t_due, detection box or None, seq): one frame of latency
+    pending = []  # (t_capture, detection box or None, seq), delivered ``latency`` after capture
     n_frames = n_in = n_tracked = n_ctrl = 0
     dist, speeds, tilts, log = [], [], [], []
     t, next_ctrl, next_cam, seq = 0.0, 0.0, dt_cam, 0
@@ -188,9 +191,9 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
             if b is not None:
                 b = b + rng.normal(0, noise_px, 4)
                 b[2:] = np.maximum(b[2:], 2.0)
-            if pending is not None:  # deliver last frame's detection now (latency dt_cam)
-                _deliver(trk, held, pending, W, H)
-            pending = (t, b, seq)
+            pending.append((t, b, seq))
+        while pending and t >= pending[0][0] + latency - 1e-9:
+            _deliver(trk, held, pending.pop(0), W, H)
         if t >= next_ctrl - 1e-9:
             next_ctrl += dt_ctrl
             gyro = quad.w + rng.normal(0, prof.sim.gyro_noise_radps, 3)
@@ -209,7 +212,7 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
                 cmd_q, cmd_th = np.asarray(cmd.q_frd_to_ned), cmd.thrust_01
             if log_every and int(round(t / dt_ctrl)) % log_every == 0:
                 log.append({"t": round(t, 2), "state": est.state.value, "p": quad.p.round(2).tolist(),
-                            "v": round(float(np.linalg.norm(quad.v)), 2),
+                            "v": round(float(np.linalg.norm(quad.v)), 2), "thrust": round(cmd_th, 4),
                             **{k: round(v, 3) for k, v in raw.info.items() if isinstance(v, float)}})
         quad.step(dt_phys, cmd_q, cmd_th)
         t += dt_phys
@@ -251,6 +254,8 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--noise-px", type=float, default=2.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--camera-hz", type=float, default=None, help="default: the profile's sim.camera_rate_hz")
+    ap.add_argument("--latency", type=float, default=None, help="detection latency, s (default one frame)")
     ap.add_argument("--drag", type=float, default=0.35, help="linear drag, 1/s")
     ap.add_argument("--set", action="append", default=[], metavar="dotted.key=value")
     ap.add_argument("--log-every", type=int, default=0, help="print the state every N controller steps")
@@ -259,7 +264,7 @@ def main(argv=None) -> int:
     for kv in a.set:
         k, v = kv.split("=", 1)
         over[k] = json.loads(v) if v[:1] in "-0123456789[{tf\"" else v
-    r = run(a.scenario, a.profile, a.mode, a.tracker, a.duration, a.noise_px, a.seed, a.drag, over, a.log_every)
+    r = run(a.scenario, a.profile, a.mode, a.tracker, a.duration, a.noise_px, a.seed, a.drag, over, a.log_every, a.camera_hz, a.latency)
     for row in r.pop("log"):
         print(json.dumps(row))
     print(json.dumps(r, indent=1))

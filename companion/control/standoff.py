@@ -12,9 +12,9 @@ a = k_s e - k_r eta / rho, is exactly a velocity loop on eta with the reference
 eta* = (k_s / k_r)(1 - rho) (i.e. dd/dt = -(k_s/k_r)(d - d*)), so the bounds go on the reference:
 
     eta* = clip((k_s / k_r)(1 - rho), -1/TTC_min, min(1/TTC_min, v_max / d_hat))
-    a_bar = k_r (eta* - eta) / rho                     (k_s: gain_size_mps2, k_r: gain_rate_mps)
+    a_bar = k_r (eta* - eta) / max(rho, 0.5)           (k_s: gain_size_mps2, k_r: gain_rate_mps)
 
-clipped to +-accel_max_mps2: the time to contact never drops below TTC_min in steady approach,
+clipped to +-accel_max_mps2 and low-passed (accel_filter_s): the time to contact never drops below TTC_min in steady approach,
 and with a prior target height the closing speed stays below v_max.  d_hat = f_y H_assumed / h is
 used only when ``assumed_target_height_m`` > 0 (e.g. 1.7 m for a person); without it the speed is
 bounded in relative terms by the time-to-contact limit alone.  rho is floored at
@@ -28,6 +28,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+RHO_GAIN_MIN = 0.5
+
 
 class LogSizeFilter:
     """Kalman filter on x = [ln h, d ln h / dt] with white-jerk-like process noise ``q``."""
@@ -81,11 +84,13 @@ class StandoffRegulator:
         self.h_star_px = cfg.target_height_frac * float(image_height_px)
         self.fy_px = float(fy_px)
         self.filter = LogSizeFilter(cfg.rate_process_noise)
-        self._last_key = None
+        self.reset()
 
     def reset(self) -> None:
         self.filter.reset()
         self._last_key = None
+        self._a: float | None = None
+        self._t: float | None = None
 
     def step(self, t_s: float, h_px: float, key) -> tuple[float, dict]:
         """``h_px``: the newest measured box height; ``key`` changes when it is a new measurement
@@ -109,8 +114,14 @@ class StandoffRegulator:
             v_hat = eta * d_hat
             eta_hi = min(eta_hi, c.speed_max_mps / d_hat)
         eta_ref = float(np.clip(lam * (1.0 - rho), -eta_lim, eta_hi))
-        a = c.gain_rate_mps * (eta_ref - eta) / rho
+        # 1/rho turns the 1/TTC error into a speed error (d = d*/rho); floored at rho = 0.5, or far
+        # away a small box's noisy growth rate would be amplified into pitch jitter
+        a = c.gain_rate_mps * (eta_ref - eta) / max(rho, RHO_GAIN_MIN)
         a = float(np.clip(a, -c.accel_max_mps2, c.accel_max_mps2))
+        if self._a is not None and self._t is not None and c.accel_filter_s > 0.0:
+            k = min(1.0, max(0.0, t_s - self._t) / (c.accel_filter_s + 1e-12))
+            a = self._a + k * (a - self._a)
+        self._a, self._t = a, t_s
         info = {"standoff_rho": rho, "standoff_e": e, "eta_1ps": eta,
                 "ttc_s": (1.0 / eta) if eta > 1e-6 else math.inf, "closing_speed_mps": v_hat, "eta_ref_1ps": eta_ref,
                 "a_bar_mps2": a}

@@ -9,8 +9,8 @@ an :class:`AttitudeThrust` for PX4 (q FRD->NED, thrust 0..1).  What it promises:
   :mod:`standoff`, the stand-off section's better-damped lateral / vertical gains, and the force
   built in the level heading frame (``law.desired_force_level``).
 * COASTING: the forward push decays as exp(-t_coast / coast_decay_s); lateral, vertical and yaw
-  corrections keep running on the EKF prediction but never exceed, per axis, the magnitude they
-  had at the last TRACKING step.
+  corrections keep running on the EKF prediction, never exceed, per axis, the magnitude they had
+  at the last TRACKING step, and fade with the same factor (so the vehicle levels out smoothly).
 * LOST, IDLE or no estimate: level at hover thrust on the current heading (source "level-out").
 * Non-finite IMU / estimate / result: the same level/hover command with source "fallback" and
   ``info["reason"]``; nothing non-finite ever leaves ``step``.
@@ -173,10 +173,13 @@ class VisualController:
         psi_d = law.desired_yaw(psi, e_w, de_w, self.gains, dt_yaw, yaw_max)
         yaw_off = math.remainder(psi_d - psi, 2 * math.pi)
         if state == TrackState.COASTING:
+            # bounded by the last tracked correction, and fading with the push: a correction held
+            # for the whole coast (2 s) would integrate into metres of drift on a stale prediction
             _, ay0, az0, yo0 = self._last_tracked
-            a[1] = float(np.clip(a[1], -abs(ay0), abs(ay0)))
-            a[2] = float(np.clip(a[2], -abs(az0), abs(az0)))
-            yaw_off = float(np.clip(yaw_off, -abs(yo0), abs(yo0)))
+            fade = math.exp(-info["t_coast_s"] / cfg.coast_decay_s)
+            a[1] = float(np.clip(a[1], -abs(ay0), abs(ay0))) * fade
+            a[2] = float(np.clip(a[2], -abs(az0), abs(az0))) * fade
+            yaw_off = float(np.clip(yaw_off, -abs(yo0), abs(yo0))) * fade
             psi_d = psi + yaw_off
         else:
             self._last_tracked = (a_bar, float(a[1]), float(a[2]), yaw_off)
