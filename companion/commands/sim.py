@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default="park-run", choices=SCENARIOS)
     p.add_argument("--duration", type=float, default=20.0, help="seconds of flight after OFFBOARD engages (default 20)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None, help="output folder (default sim_out/SCENARIO)")
+    p.add_argument("--out", default=None, help="output folder (default runs/sim-SCENARIO)")
     p.add_argument("--perception", choices=("pipeline", "oracle"), default="pipeline",
                    help="pipeline: the real detector + tracker; oracle: the true box + the profile's noise")
     p.add_argument("--no-video", action="store_true", help="skip track.mp4")
@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
         print("companion sim: --duration must be > 0")
         return 2
     profile = args.profile or default_profile(args.scenario)
-    out = args.out or f"sim_out/{args.scenario}"
+    out = args.out or f"runs/sim-{args.scenario}"
     try:
         rep = run_sim(profile, args.scenario, duration_s=args.duration, seed=args.seed, out_dir=out,
                       perception=args.perception, video=not args.no_video, width=args.width, height=args.height,
