@@ -33,13 +33,13 @@ def _profile(port: int, **over):
     return load_profile("indoor").with_overrides(base)
 
 
-async def _until(pred, timeout_s: float, what: str, poll_s: float = 0.02):
+async def _until(pred, timeout_s: float, what: str, poll_s: float = 0.02, why=None):
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         if pred():
             return
         await asyncio.sleep(poll_s)
-    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}" + (f" ({why()})" if why else ""))
 
 
 class Harness:
@@ -220,7 +220,9 @@ async def test_pilot_mode_switch_app_yields_and_never_reengages(tmp_path):
         await h.engage()
         t_sw = time.monotonic()
         h.mock.control(cmd="pilot_mode", mode="POSCTL")
-        await _until(lambda: h.app.counters.pilot_takeovers == 1, 3.0, "the app to notice the pilot")
+        await _until(lambda: h.app.counters.pilot_takeovers == 1, 3.0, "the app to notice the pilot",
+                     why=lambda: f"state {h.app.state.value}: {h.app.last_reason}; mode {h.app.link.flight_mode}; "
+                                 f"counters {h.app.snapshot().counters}")
         assert h.app.state.value == "WAITING_FOR_TARGET"
         assert not h.app.link.commanding
         await asyncio.sleep(2.0)
