@@ -43,6 +43,15 @@ from companion.frames import (
 E3 = np.array([0.0, 0.0, 1.0])
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """3-vector cross product (np.cross costs ~50x more per call at 100 Hz)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return float(min(max(x, lo), hi))
+
+
 @dataclass(frozen=True)
 class Gains:
     """The paper's gains (method.md section 3): pixels -> m/s^2 (phi, tau) and rad/s (psi)."""
@@ -88,8 +97,8 @@ def body_acceleration(a_theta: float, e_w: float, de_w: float, e_h: float, de_h:
                       lateral_max_mps2: float = math.inf) -> np.ndarray:
     """a in body FLU (m/s^2): forward push, lateral (left +) and vertical (up +) PD terms, the
     last two clipped to +-``lateral_max_mps2``."""
-    a_y = float(np.clip(g.kp_phi * e_w + g.kd_phi * de_w, -lateral_max_mps2, lateral_max_mps2))
-    a_z = float(np.clip(g.kp_tau * e_h + g.kd_tau * de_h, -lateral_max_mps2, lateral_max_mps2))
+    a_y = _clip(g.kp_phi * e_w + g.kd_phi * de_w, -lateral_max_mps2, lateral_max_mps2)
+    a_z = _clip(g.kp_tau * e_h + g.kd_tau * de_h, -lateral_max_mps2, lateral_max_mps2)
     return np.array([a_theta, a_y, a_z])
 
 
@@ -141,7 +150,7 @@ def desired_yaw(psi_enu_rad: float, e_w: float, de_w: float, g: Gains, dt_s: flo
 
     The offset is clipped to +-``max_offset_rad``: PX4's attitude loop turns a yaw offset into a
     yaw rate (MC_YAW_P x offset), so this bounds the yaw rate the setpoint asks for."""
-    d = float(np.clip((g.kp_psi * e_w + g.kd_psi * de_w) * dt_s, -max_offset_rad, max_offset_rad))
+    d = _clip((g.kp_psi * e_w + g.kd_psi * de_w) * dt_s, -max_offset_rad, max_offset_rad)
     return wrap_pi(psi_enu_rad + d)
 
 
@@ -151,13 +160,13 @@ def desired_rotation(f_d_enu: np.ndarray, psi_d_enu_rad: float) -> np.ndarray:
     n = float(np.linalg.norm(f))
     r3 = f / n if n > 1e-9 else E3.copy()
     y_c = np.array([-math.sin(psi_d_enu_rad), math.cos(psi_d_enu_rad), 0.0])
-    r1 = np.cross(y_c, r3)
+    r1 = _cross(y_c, r3)
     n1 = float(np.linalg.norm(r1))
     if n1 < 1e-6:  # r_3 along y_c (90 deg roll): cannot happen within the tilt limit; stay defined
-        r1 = np.cross(np.cross(r3, np.array([math.cos(psi_d_enu_rad), math.sin(psi_d_enu_rad), 0.0])), r3)
+        r1 = _cross(_cross(r3, np.array([math.cos(psi_d_enu_rad), math.sin(psi_d_enu_rad), 0.0])), r3)
         n1 = float(np.linalg.norm(r1))
     r1 /= n1
-    r2 = np.cross(r3, r1)
+    r2 = _cross(r3, r1)
     return np.column_stack([r1, r2, r3])
 
 
@@ -167,9 +176,9 @@ def desired_rotation_x_c(f_d_enu: np.ndarray, psi_d_enu_rad: float) -> np.ndarra
     f = np.asarray(f_d_enu, dtype=float)
     r3 = f / np.linalg.norm(f)
     x_c = np.array([math.cos(psi_d_enu_rad), math.sin(psi_d_enu_rad), 0.0])
-    r2 = np.cross(r3, x_c)
+    r2 = _cross(r3, x_c)
     r2 /= np.linalg.norm(r2)
-    r1 = np.cross(r2, r3)
+    r1 = _cross(r2, r3)
     return np.column_stack([r1, r2, r3])
 
 

@@ -113,11 +113,11 @@ class StandoffRegulator:
             d_hat = self.fy_px * c.assumed_target_height_m / h
             v_hat = eta * d_hat
             eta_hi = min(eta_hi, c.speed_max_mps / d_hat)
-        eta_ref = float(np.clip(lam * (1.0 - rho), -eta_lim, eta_hi))
+        eta_ref = min(max(lam * (1.0 - rho), -eta_lim), eta_hi)
         # 1/rho turns the 1/TTC error into a speed error (d = d*/rho); floored at rho = 0.5, or far
         # away a small box's noisy growth rate would be amplified into pitch jitter
         a = c.gain_rate_mps * (eta_ref - eta) / max(rho, RHO_GAIN_MIN)
-        a = float(np.clip(a, -c.accel_max_mps2, c.accel_max_mps2))
+        a = min(max(a, -c.accel_max_mps2), c.accel_max_mps2)
         if self._a is not None and self._t is not None and c.accel_filter_s > 0.0:
             k = min(1.0, max(0.0, t_s - self._t) / (c.accel_filter_s + 1e-12))
             a = self._a + k * (a - self._a)

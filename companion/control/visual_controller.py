@@ -177,9 +177,9 @@ class VisualController:
             # for the whole coast (2 s) would integrate into metres of drift on a stale prediction
             _, ay0, az0, yo0 = self._last_tracked
             fade = math.exp(-info["t_coast_s"] / cfg.coast_decay_s)
-            a[1] = float(np.clip(a[1], -abs(ay0), abs(ay0))) * fade
-            a[2] = float(np.clip(a[2], -abs(az0), abs(az0))) * fade
-            yaw_off = float(np.clip(yaw_off, -abs(yo0), abs(yo0))) * fade
+            a[1] = min(max(float(a[1]), -abs(ay0)), abs(ay0)) * fade
+            a[2] = min(max(float(a[2]), -abs(az0)), abs(az0)) * fade
+            yaw_off = min(max(yaw_off, -abs(yo0)), abs(yo0)) * fade
             psi_d = psi + yaw_off
         else:
             self._last_tracked = (a_bar, float(a[1]), float(a[2]), yaw_off)
