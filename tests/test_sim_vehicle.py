@@ -101,3 +101,11 @@ def test_measured_state_has_the_profile_noise():
     g = np.array([v.measured().omega_frd_radps for _ in range(2000)])
     assert g.std(axis=0) == pytest.approx([0.01] * 3, rel=0.15)
     assert np.all(v.state().omega_frd_radps == 0.0)
+
+
+def test_a_wreck_falls_to_the_ground():
+    v = RotorpyVehicle(position_ned_m=(0, 0, -2.0))
+    v.crash("collided with wall")
+    for _ in range(200):  # 1 s: a 2 m fall takes 0.64 s
+        s = v.step(DT, np.array([1.0, 0, 0, 0]), 0.9)
+    assert s.crashed and s.on_ground and s.position_ned_m[2] == pytest.approx(0.0, abs=1e-9)

@@ -219,14 +219,17 @@ class RotorpyVehicle:
         s = self._rp_state
         v_before = s["v"].copy()
         if self.crashed:
-            # Wreck: no thrust, rests on the ground.
-            s = dict(s, v=np.zeros(3), w=np.zeros(3), rotor_speeds=np.zeros(4))
-            s["x"] = s["x"].copy()
-            s["x"][2] = max(0.0, s["x"][2])
+            # Wreck: no thrust; it falls (no drag) and then rests on the ground.
+            x, v = s["x"].copy(), np.zeros(3)
+            vz = float(s["v"][2]) - self._g * dt_s if x[2] > 0.0 else 0.0
+            x[2] = max(0.0, x[2] + vz * dt_s)
+            v[2] = vz if x[2] > 0.0 else 0.0
+            s = dict(s, x=x, v=v, w=np.zeros(3), rotor_speeds=np.zeros(4))
             self._rp_state = s
             self._t += dt_s
-            self._specific_force_frd = quat_to_rot(self._q_frd_ned(s["q"])).T @ np.array([0.0, 0.0, -self._g])
-            self._on_ground = True
+            R = quat_to_rot(self._q_frd_ned(s["q"]))
+            self._specific_force_frd = np.zeros(3) if x[2] > 0.0 else R.T @ np.array([0.0, 0.0, -self._g])
+            self._on_ground = x[2] <= 0.0
             return self.state()
         q = self._q_frd_ned(s["q"])
         q_sp = np.asarray(q_sp_frd_to_ned, float)
