@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     keys = ("offboard_time_fraction", "target_in_view_fraction", "tracked_fraction", "mean_iou",
             "image_error_px_median", "distance_m_initial", "distance_m_final", "distance_m_min", "speed_mps_max",
-            "collided", "end_state", "frames_rendered", "frames_processed", "frames_dropped", "wall_time_s")
+            "collided", "collisions", "end_state", "frames_rendered", "frames_processed", "frames_dropped", "wall_time_s")
     for k in keys:
         print(f"  {k}: {rep.get(k)}")
     print(f"report: {out}/report.json")

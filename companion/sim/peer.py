@@ -238,8 +238,8 @@ def main(argv: list[str] | None = None) -> int:
                         "still renders when that frame is 3 ticks old); all: render every tick")
     p.add_argument("--start-immediately", action="store_true",
                    help="scenario time starts now, not at the first OFFBOARD")
-    p.add_argument("--priority", type=int, default=-5,
-                   help="nice value of the mock (physics + telemetry), default -5 where permitted: a real "
+    p.add_argument("--priority", type=int, default=-10,
+                   help="nice value of the mock (physics + telemetry), default -10 where permitted: a real "
                         "autopilot never stalls, so a busy host must not make the simulated one stall")
     args, rest = p.parse_known_args(argv)
     import os
