@@ -49,9 +49,10 @@ class Harness:
         self.port = free_udp_port()
         if not shipped_watchdog:
             # Tests of OTHER behaviours must not fail on a host that steals the CPU for > 100 ms
-            # (measured here at load 9-11 on 2 shared cores); the watchdog tests keep the
-            # shipped 100 ms limit.
+            # (measured here at load 9-12 on 2 shared cores: 200 ms telemetry gaps too); the
+            # stream and watchdog tests keep the shipped limits.
             over.setdefault("safety.command_max_age_s", 0.5)
+            over.setdefault("link.telemetry_stale_s", 0.5)
         self.profile = _profile(self.port, **over)
         self.source = command_source or HoverHold(self.profile.controller)
         self.app = App(self.profile, command_source=self.source, handle_signals=False)
@@ -69,9 +70,14 @@ class Harness:
         await _until(lambda: self.app.state.value == "WAITING_FOR_TARGET", 15.0, "the app to connect")
         return self
 
+    def why(self) -> str:
+        a = self.app
+        return (f"state {a.state.value}: {a.last_reason}; mode {a.link.flight_mode}; counters {a.snapshot().counters}; "
+                f"mock {[r for r in self.mock.records() if r['kind'] in ('mode', 'command') and r.get('command') != 512]}")
+
     async def engage(self):
         self.app.inbox.put(PointPrompt(100.0, 100.0))
-        await _until(lambda: self.app.state.value == "OFFBOARD_TRACKING", 10.0, "OFFBOARD_TRACKING")
+        await _until(lambda: self.app.state.value == "OFFBOARD_TRACKING", 10.0, "OFFBOARD_TRACKING", why=self.why)
         await _until(lambda: self.app.link.flight_mode == "OFFBOARD", 3.0, "PX4 to report OFFBOARD")
 
     async def __aexit__(self, *exc):
@@ -134,7 +140,7 @@ async def test_offboard_refused_is_reported_and_safe(tmp_path):
         h.app.add_observer(type("O", (), {"on_state": lambda self, o, n, r, t: states.append((o, n, r))})())
         n0, t0 = h.app.link.attitude_q.count, time.monotonic()
         h.app.inbox.put(PointPrompt(10.0, 10.0))
-        await _until(lambda: h.app.counters.offboard_refused == 1, 10.0, "the refusal")
+        await _until(lambda: h.app.counters.offboard_refused == 1, 10.0, "the refusal", why=h.why)
         # the link raised the attitude stream to link.telemetry_rate_hz (MAV_CMD 511 honoured)
         att_hz = (h.app.link.attitude_q.count - n0) / (time.monotonic() - t0)
         assert att_hz >= 0.6 * h.profile.link.telemetry_rate_hz, att_hz
