@@ -14,10 +14,18 @@ appearance.  Bad inputs (no boxes, NaN boxes, a prompt outside the image) give d
 
 Threading: ``predict`` runs at IMU rate on the app's loop thread, ``update`` on the perception
 worker; a lock makes each call atomic.  Both are O(N) numpy over the N boxes.
+
+Latency: ``predict`` has usually taken the state PAST a frame's capture time ``t_s`` when its
+detections arrive (render/camera + perception time).  The frame is compared and fused at its
+own time: the prediction is moved back by the motion the filter predicted since ``t_s`` (kept as
+a short history of the predicted displacement) and the chosen box forward by the same amount.
+Fusing the stale box into the current state instead makes the velocity state learn the opposite
+of the gyro flow (a nose-down pitch then predicts the box moving DOWN while it moves up).
 """
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 
@@ -62,6 +70,8 @@ class Tracker:
         self._frame_seq = -1
         self._gyro: np.ndarray | None = None
         self.last_terms: dict = {}
+        self._disp = np.zeros(2)  # cumulative predicted (x, y) motion of the box, px
+        self._hist: collections.deque = collections.deque(maxlen=1024)  # (t_s, _disp) after each predict
 
     def _estimate(self, t_s: float | None = None) -> TargetEstimate:
         t = float(t_s if t_s is not None else (self._t if self._t is not None else 0.0))
@@ -93,12 +103,30 @@ class Tracker:
             return
         dt = t_s - self._t
         if dt > 0:
+            before = self.ekf.box[:2]
             self.ekf.predict(dt, gyro)
             self._t = t_s
+            self._disp = self._disp + (self.ekf.box[:2] - before)
+            self._hist.append((self._t, self._disp.copy()))
         if self.state in (TrackState.TRACKING, TrackState.COASTING) and self._t_update is not None:
             # No association for longer than the timeout (frames stopped, or coasting) = lost.
             if self._t - self._t_update > self.cfg.coast_timeout_s:
                 self.state = TrackState.LOST
+
+    def _motion_since(self, t_s: float) -> np.ndarray:
+        """(dx, dy) px the filter predicted between ``t_s`` and the state's time (0 if not later)."""
+        if self._t is None or not (t_s < self._t) or not self._hist:
+            return np.zeros(2)
+        newer = None
+        for th, dh in reversed(self._hist):
+            if th <= t_s:
+                if newer is None:
+                    return self._disp - dh
+                tn, dn = newer
+                a = (t_s - th) / (tn - th) if tn > th else 1.0
+                return self._disp - (dh + a * (dn - dh))
+            newer = (th, dh)
+        return self._disp - self._hist[0][1]  # older than the history: as far back as it goes
 
     # ------------------------------------------------------------------ protocol
     def select_point(self, detections: Detections, x_px: float, y_px: float, image_bgr=None) -> TargetEstimate:
@@ -169,7 +197,9 @@ class Tracker:
             cfg = self.cfg
             t = float(detections.t_s)
             self._advance(t, self._gyro)
+            lag = self._motion_since(t)  # the state is ahead of this frame: compare and fuse at t
             pred = self.ekf.box
+            pred[:2] -= lag
             boxes = np.asarray(detections.boxes_xywh_px, dtype=float).reshape(-1, 4)
             feats = detections.features
             if feats is not None and (np.ndim(feats) != 2 or len(feats) != len(boxes)):
@@ -212,8 +242,11 @@ class Tracker:
                 self._advance(t, None)  # applies the timeout
                 self._measured = None
                 return self._estimate(t)
-            # Accepted: EKF update, appearance memory, template learning.
-            self.ekf.update(chosen)
+            # Accepted: EKF update (the box moved forward to the state's time), appearance memory,
+            # template learning.
+            z = chosen.copy()
+            z[:2] += lag
+            self.ekf.update(z)
             feat = None
             if from_proposal and feats is not None:
                 feat = feats[best]
