@@ -17,6 +17,9 @@ Loop (all in PX4 frames: world NED, body FRD):
 * controller: companion.control.VisualController at the profile's rate, its command through
   companion.control.limits.sanitize, as in the app.
 
+``--world sim`` takes the target's geometry and path, the start pose and the collision test
+(walls included) from ``companion.sim.scenarios`` instead of the harness's own simple scenes.
+
 Metrics: in_view_frac (camera frames with the target's centre inside the image), tracked_frac,
 min / final / mean-last-5-s distance (drone to the target's axis, horizontal, minus its half width),
 max speed, max tilt, collision (clearance < 0.3 m below the target's top), crashed (altitude < 5 cm).
@@ -138,8 +141,12 @@ def target_corners(sc: Scenario, t: float) -> np.ndarray:
 def run(scenario: str = "park-run", profile=None, mode: str | None = None, tracker: str = "real",
         duration_s: float | None = None, noise_px: float = 2.0, seed: int = 0, drag_per_s: float = 0.35,
         overrides: dict | None = None, log_every: int = 0, camera_hz: float | None = None,
-        latency_s: float | None = None) -> dict:
+        latency_s: float | None = None, world: str = "own") -> dict:
     sc = SCENARIOS[scenario]
+    sim_world = None
+    if world == "sim":  # the simulator's own scenario geometry (companion.sim.scenarios), no rendering
+        from companion.sim.scenarios import build
+        sim_world = build(scenario, seed)
     prof = load_profile(profile or sc.profile)
     if overrides:
         prof = prof.with_overrides(overrides)
@@ -150,13 +157,19 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
     W, H = cam.width_px, cam.height_px
     ctrl = VisualController(cc, cam)
     rng = np.random.default_rng(seed)
-    quad = Quad(sc.drone_p0_ned, sc.drone_yaw0, cc.mass_kg, cc.hover_thrust_01, drag_per_s)
+    p0, yaw0 = sc.drone_p0_ned, sc.drone_yaw0
+    if sim_world is not None:
+        p0, yaw0 = sim_world.drone_start_ned_m, sim_world.drone_start_yaw_rad
+    quad = Quad(p0, yaw0, cc.mass_kg, cc.hover_thrust_01, drag_per_s)
+
+    def corners(t):
+        return sim_world.target.world_vertices(t) if sim_world is not None else target_corners(sc, t)
     dur = duration_s or sc.duration_s
     dt_phys, dt_ctrl, dt_cam = 0.005, 1.0 / cc.rate_hz, 1.0 / (camera_hz or prof.sim.camera_rate_hz)
     latency = dt_cam if latency_s is None else latency_s
 
     def true_box(t):
-        uv = cam.project_ned(target_corners(sc, t), quad.p, quat_to_rot(quad.q))
+        uv = cam.project_ned(corners(t), quad.p, quat_to_rot(quad.q))
         if not np.all(np.isfinite(uv)):
             return None, False
         x0, y0 = uv.min(0)
@@ -216,8 +229,15 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
                             **{k: round(v, 3) for k, v in raw.info.items() if isinstance(v, float)}})
         quad.step(dt_phys, cmd_q, cmd_th)
         t += dt_phys
-        c, _ = sc.target(t)
-        d = math.hypot(*(quad.p[:2] - c[:2])) - sc.size_wh_m[0] / 2
+        if sim_world is not None:
+            c = sim_world.target.pose(t)[1]
+            d = math.hypot(*(quad.p[:2] - c[:2])) - sim_world.target.radius_xy()
+            hit = sim_world.collision(quad.p, t)
+            if hit is not None:
+                collision = collision or f"{hit} at t={t:.1f}s"
+        else:
+            c, _ = sc.target(t)
+            d = math.hypot(*(quad.p[:2] - c[:2])) - sc.size_wh_m[0] / 2
         dist.append(d)
         speeds.append(float(np.linalg.norm(quad.v)))
         tilts.append(math.degrees(tilt_rad(quad.q)))
@@ -228,7 +248,7 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
     dist = np.array(dist)
     last = dist[-int(5.0 / dt_phys):]
     return {
-        "scenario": scenario, "profile": prof.name, "mode": cc.mode, "tracker": tracker, "duration_s": dur,
+        "scenario": scenario, "world": world, "profile": prof.name, "mode": cc.mode, "tracker": tracker, "duration_s": dur,
         "in_view_frac": n_in / max(n_frames, 1), "tracked_frac": n_tracked / max(n_ctrl, 1),
         "min_dist_m": float(dist.min()), "final_dist_m": float(dist[-1]), "last5s_mean_dist_m": float(last.mean()),
         "last5s_std_dist_m": float(last.std()), "max_speed_mps": float(max(speeds)), "max_tilt_deg": float(max(tilts)),
@@ -256,6 +276,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--camera-hz", type=float, default=None, help="default: the profile's sim.camera_rate_hz")
     ap.add_argument("--latency", type=float, default=None, help="detection latency, s (default one frame)")
+    ap.add_argument("--world", choices=["own", "sim"], default="own",
+                    help="sim: the target, its path and the walls of companion.sim.scenarios (same seed)")
     ap.add_argument("--drag", type=float, default=0.35, help="linear drag, 1/s")
     ap.add_argument("--set", action="append", default=[], metavar="dotted.key=value")
     ap.add_argument("--log-every", type=int, default=0, help="print the state every N controller steps")
@@ -264,7 +286,7 @@ def main(argv=None) -> int:
     for kv in a.set:
         k, v = kv.split("=", 1)
         over[k] = json.loads(v) if v[:1] in "-0123456789[{tf\"" else v
-    r = run(a.scenario, a.profile, a.mode, a.tracker, a.duration, a.noise_px, a.seed, a.drag, over, a.log_every, a.camera_hz, a.latency)
+    r = run(a.scenario, a.profile, a.mode, a.tracker, a.duration, a.noise_px, a.seed, a.drag, over, a.log_every, a.camera_hz, a.latency, a.world)
     for row in r.pop("log"):
         print(json.dumps(row))
     print(json.dumps(r, indent=1))
