@@ -46,7 +46,7 @@ def test_companion_and_ablation_run_end_to_end(tmp_path):
     assert rc == 0
     m = json.loads((tmp_path / "metrics.json").read_text())
     names = set(m["mean"])
-    assert {"companion", "mil", "companion(3,0,0)", "companion(3,3,4)", "companion-template", "companion+cap"} <= names
+    assert {"companion", "mil", "companion(3,0,0)", "companion(3,3,4)", "companion+cap"} <= names
     for t, row in m["mean"].items():
         assert 0.0 <= row["success_auc"] <= 1.0 and row["frames"] == 8, t
     assert "Ablation" in (tmp_path / "summary.md").read_text()

@@ -87,7 +87,7 @@ def _parse_set(items: list[str]) -> dict:
     return out
 
 
-def build_specs(trackers: list[str], ablation: bool, cap: bool):
+def build_specs(trackers: list[str], ablation: bool, cap: bool, base_weights=None):
     from companion.eval.runner import TrackerSpec
 
     specs = []
@@ -97,7 +97,10 @@ def build_specs(trackers: list[str], ablation: bool, cap: bool):
         for li, le, lm in PAPER_WEIGHTS:
             o = {"tracker.lambda_iou": float(li), "tracker.lambda_ekf": float(le), "tracker.lambda_map": float(lm), **TEMPLATE_OFF}
             specs.append(TrackerSpec(f"companion({li},{le},{lm})", "companion", o))
-        specs.append(TrackerSpec("companion-template", "companion", dict(TEMPLATE_OFF)))
+        # (3,3,4) with the template off is also "companion with its extra layer switched off"
+        # for the shipped weights; any other profile weights get their own template-off run.
+        if base_weights is not None and tuple(base_weights) != (3.0, 3.0, 4.0):
+            specs.append(TrackerSpec("companion-template", "companion", dict(TEMPLATE_OFF)))
     if ablation or cap:
         specs.append(TrackerSpec("companion+cap", "companion", {}, inject_truth=True))
     return specs
@@ -127,7 +130,7 @@ def write_summary(path: Path, summary: dict, notes: list[str]) -> None:
                   "| (λ_IOU, λ_EKF, λ_MAP) | template | Tracked % | Overlap % | AUC | P@20 |", "|---|---|---|---|---|---|"]
         for t in abl + [x for x in ("companion-template", "companion", "companion+cap") if x in mean]:
             m = mean[t]
-            tmpl = "off" if t != "companion" and t != "companion+cap" else "profile"
+            tmpl = "off" if t.startswith("companion(") or t == "companion-template" else "on (profile)"
             lines.append(f"| {t} | {tmpl} | {100 * m['tracked']:.0f} | {100 * m['overlap']:.0f} | "
                          f"{m['success_auc']:.3f} | {m['precision_20px']:.3f} |")
     path.write_text("\n".join(lines) + "\n")
@@ -168,7 +171,8 @@ def run(args: argparse.Namespace) -> int:
     if "nanotrack" in names and not args.nanotrack_dir:
         names.remove("nanotrack")
         notes.append("nanotrack skipped: no --nanotrack-dir")
-    specs = build_specs(names, args.ablation, args.detector_cap)
+    t = base.tracker
+    specs = build_specs(names, args.ablation, args.detector_cap, (t.lambda_iou, t.lambda_ekf, t.lambda_map))
     peers = {}
     for sp in specs:
         if sp.kind != "companion":
