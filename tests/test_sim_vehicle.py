@@ -109,3 +109,10 @@ def test_a_wreck_falls_to_the_ground():
     for _ in range(200):  # 1 s: a 2 m fall takes 0.64 s
         s = v.step(DT, np.array([1.0, 0, 0, 0]), 0.9)
     assert s.crashed and s.on_ground and s.position_ned_m[2] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_state_flags_are_plain_bools():
+    v = RotorpyVehicle(position_ned_m=(0, 0, -0.5))
+    v.crash("test")
+    s = v.step(DT, np.array([1.0, 0, 0, 0]), 0.0)
+    assert type(s.crashed) is bool and type(s.on_ground) is bool

@@ -188,8 +188,8 @@ class RotorpyVehicle:
             q_frd_to_ned=self._q_frd_ned(s["q"]),
             omega_frd_radps=M_FLU_FRD @ s["w"],
             specific_force_frd_mps2=self._specific_force_frd.copy(),
-            on_ground=self._on_ground,
-            crashed=self.crashed,
+            on_ground=bool(self._on_ground),  # plain bools: the mock puts them in JSON
+            crashed=bool(self.crashed),
         )
 
     def measured(self) -> VehicleState:
@@ -229,7 +229,7 @@ class RotorpyVehicle:
             self._t += dt_s
             R = quat_to_rot(self._q_frd_ned(s["q"]))
             self._specific_force_frd = np.zeros(3) if x[2] > 0.0 else R.T @ np.array([0.0, 0.0, -self._g])
-            self._on_ground = x[2] <= 0.0
+            self._on_ground = bool(x[2] <= 0.0)
             return self.state()
         q = self._q_frd_ned(s["q"])
         q_sp = np.asarray(q_sp_frd_to_ned, float)
