@@ -48,11 +48,19 @@ def _box_or_none(b) -> np.ndarray | None:
 
 
 class Tracker:
-    """``Tracker(cfg: TrackerConfig, camera: PinholeCamera | None, refiner=None)``."""
+    """``Tracker(cfg: TrackerConfig, camera: PinholeCamera | None, refiner="auto")``.
 
-    def __init__(self, cfg, camera: PinholeCamera | None = None, refiner=None):
+    ``refiner="auto"`` builds the profile's template layer (None when it is off).  The layer only
+    acts when the caller passes the frame (``select_point/select_box/update(..., image_bgr=...)``).
+    """
+
+    def __init__(self, cfg, camera: PinholeCamera | None = None, refiner="auto"):
         self.cfg = cfg
         self.camera = camera
+        if isinstance(refiner, str) and refiner == "auto":
+            from companion.tracking.template import build_template_layer
+
+            refiner = build_template_layer(cfg)
         self.refiner = refiner
         self._lock = threading.Lock()
         self._reset()
