@@ -57,11 +57,12 @@ def main() -> None:
     import cv2
 
     print(f"load average {os.getloadavg()[0]:.1f}, cv2 threads {cv2.getNumThreads()}, cpus {os.cpu_count()}")
-    print(f"{'scenario':<12} {'544x960 ms':>10} {'fps':>6} {'272x480 ms':>10} {'fps':>6}")
+    print(f"{'scenario':<12} {'544x960 ms':>10} {'fps':>6} {'x 60 Hz':>8} {'272x480 ms':>10} {'fps':>6} {'small/big':>9}")
     for name in a.scenarios:
         big = bench_render(name, 960, 544, a.frames)
         small = bench_render(name, 480, 272, a.frames)
-        print(f"{name:<12} {big * 1e3:10.1f} {1 / big:6.1f} {small * 1e3:10.1f} {1 / small:6.1f}")
+        print(f"{name:<12} {big * 1e3:10.1f} {1 / big:6.1f} {1 / big / 60:8.2f} {small * 1e3:10.1f} {1 / small:6.1f} "
+              f"{small / big:9.2f}")
     sps = bench_physics()
     print(f"physics: {sps:.0f} rotorpy steps/s at dt 5 ms = {sps * 0.005:.1f}x real time (attitude loop included)")
 
