@@ -245,8 +245,10 @@ def check_sim(out: Path) -> float:
             continue
         slope = float(np.dot(truth_k, app_k) / np.dot(truth_k, truth_k))
         corr = float(np.corrcoef(truth_k, app_k)[0, 1])
-        verdict(f"D sim ImuSample vs truth, axis {ax}", slope > 0.8 and corr > 0.8,
-                f"slope {slope:+.2f} (1 = same sign and size), correlation {corr:+.2f}, {int(m.sum())} samples")
+        weak = float(np.std(truth_k)) < 0.05  # little motion: the profile's gyro noise dominates the correlation
+        verdict(f"D sim ImuSample vs truth, axis {ax}", 0.8 < slope < 1.2 and (corr > 0.8 or weak),
+                f"slope {slope:+.2f} (1 = same sign and size), correlation {corr:+.2f}, truth std "
+                f"{np.std(truth_k):.3f} rad/s, {int(m.sum())} samples")
     det = np.array(d["detections"])
     lat = det[:, 1] - det[:, 0]
     print(f"      frame latency capture t_s -> detections in the app: median {1e3 * np.median(lat):.0f} ms, "
