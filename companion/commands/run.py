@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
     async def main() -> int:
-        if args.no_operator:
+        if args.no_operator and not (args.record or app.profile.record.enabled):
             return await app.run()
         try:
             from companion.operator import attach_operator
@@ -56,7 +56,9 @@ def run(args: argparse.Namespace) -> int:
             log.warning("operator package missing: no live view (--prompt still works)")
             return await app.run()
         try:
-            op = attach_operator(app, app.profile, record_dir=args.record, argv=sys.argv)
+            # --no-operator drops the live view / JSON API, never a requested recording.
+            prof = app.profile.with_overrides({"prompt.liveview_enabled": False}) if args.no_operator else app.profile
+            op = attach_operator(app, prof, record_dir=args.record, argv=sys.argv)
         except Exception as e:  # RecorderError and friends: a start-up error
             print(f"companion run: recording: {e}", file=sys.stderr)
             app.link.close()
