@@ -54,7 +54,7 @@ class LinkConfig(_Section):
 class CameraConfig(_Section):
     """Pinhole camera fixed to the body.  Method.md section 4: Arducam IMX477 at 544x960, 60 Hz."""
 
-    source: str = "sim"  # /dev/videoN, "gst:<pipeline>", a video file, an image folder, "sim://host:port"
+    source: str = "/dev/video0"  # /dev/videoN, "gst:<pipeline>", a video file, an image folder, "sim://host:port"
     width_px: Annotated[int, Field(gt=0, le=8192)] = 960
     height_px: Annotated[int, Field(gt=0, le=8192)] = 544
     rate_hz: Annotated[float, Field(gt=0.0, le=1000.0)] = 60.0
