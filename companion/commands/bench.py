@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"any of embedded, fastsam-s, fastsam-x, onnx-s, onnx-x (default: {' '.join(DEFAULT_BACKENDS)})")
     p.add_argument("--seconds", type=float, default=5.0, help="timing budget per measurement (at least 3 runs)")
     p.add_argument("--profile", default="indoor", help="profile whose perception section is used (sizes, thresholds)")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--threads", type=int, default=0, help="torch / ONNX Runtime threads (0: the profile's perception.threads)")
     p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: run one backend, print JSON
     p.set_defaults(func=run)
 
@@ -109,12 +109,15 @@ def _one(name: str, args) -> dict:
     from companion.perception import build_perception
     from companion.perception.base import DetectorPerception, box_centres, features_at
 
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
     prof = load_profile(args.profile)
     p = prof.perception
+    threads = args.threads or p.threads  # --threads wins, else the profile's perception.threads
+    if threads > 0:
+        torch.set_num_threads(threads)
+        prof = prof.with_overrides({"perception.threads": threads})
+    res_threads = torch.get_num_threads()
     img, img_desc, mask_box = _frame_image()
-    res: dict = {"backend": name, "image": img_desc, "frame_wh": [960, 544]}
+    res: dict = {"backend": name, "image": img_desc, "frame_wh": [960, 544], "torch_threads": res_threads}
     t0 = time.perf_counter()
     if name == "embedded":
         perc = build_perception(prof.with_overrides({"perception.backend": "embedded"}))
@@ -143,7 +146,7 @@ def _one(name: str, args) -> dict:
         torch.manual_seed(0)
         rep = mod.export(YoloV8Seg(name[-1], 1), Path(tmp), name, (p.input_width_px, p.input_height_px))
         det = OnnxDetector(rep["onnx"], device=p.device, score_threshold=p.score_threshold,
-                           iou_threshold=p.nms_iou_threshold, max_detections=p.max_detections, threads=args.threads)
+                           iou_threshold=p.nms_iou_threshold, max_detections=p.max_detections, threads=threads)
         perc = DetectorPerception(det, p.max_detections, True)
         res["providers"] = det.providers
         res["input_wh"] = list(det.input_wh)

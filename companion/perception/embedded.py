@@ -3,7 +3,8 @@
 Weight-free to install (the backbone's state_dict ships in a PyPI wheel).  Boxes and scores come
 from :mod:`companion.perception.proposals` (at ``proposal_long_side_px``), the feature maps at
 strides 4 / 8 / 16 / 32 from the backbone run on the whole batch (live frame + masked copy) resized
-to ``feature_input`` (default 272x480: half of a 544x960 camera frame).  The proposals of the live
+to ``feature_input`` (shipped profiles: 320x192; boxes do not depend on it, and the appearance
+pick rate on the real sequences was the same as at 480x272, see tools/appearance_embedded.py).  The proposals of the live
 frame run in a worker thread WHILE the backbone runs (OpenCV and torch both release the GIL), so
 on two cores the frame costs about max(proposals, backbone) instead of their sum.
 """
