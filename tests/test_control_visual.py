@@ -127,12 +127,11 @@ def test_nan_inputs_give_a_safe_fallback(bad):
         i = ImuSample(0.1, np.array([np.nan, 0, 0]), quat_from_euler_zyx(0, 0, 0.4))
     cmd = c.step(e, i, t)
     assert np.all(np.isfinite(cmd.q_frd_to_ned)) and math.isfinite(cmd.thrust_01) and math.isfinite(cmd.t_s)
-    if bad != "gyro":  # gyro is not used by the law: a NaN there changes nothing
-        assert cmd.source == "fallback" and cmd.info["reason"]
-        assert tilt_rad(cmd.q_frd_to_ned) < 1e-9 and cmd.thrust_01 == PROFILE.controller.hover_thrust_01
+    assert cmd.source == "fallback" and cmd.info["reason"]
+    assert tilt_rad(cmd.q_frd_to_ned) < 1e-9 and cmd.thrust_01 == PROFILE.controller.hover_thrust_01
     # and it recovers on the next good sample, with no derivative spike
     nxt = c.step(est(CX - 100, CY, 0.11), imu(0.11), 0.11)
-    assert nxt.source == "visual" and nxt.info["de_w_pxps"] == 0.0 or bad == "gyro"
+    assert nxt.source == "visual" and nxt.info["de_w_pxps"] == 0.0
 
 
 def test_lost_and_none_level_at_hover_on_current_heading():
@@ -217,3 +216,18 @@ def test_paper_and_standoff_modes_switch_at_run_time():
     assert c.gains.kp_tau == PROFILE.controller.kp_tau == 0.08
     cmd = run(c, lambda t: est(CX, CY, t))
     assert cmd.info["mode"] == "paper" and math.isclose(cmd.info["a_bar_mps2"], PROFILE.controller.pitch_accel_mps2)
+
+
+def test_pitching_at_a_far_target_gives_no_vertical_error_rate():
+    """Pitch up at 0.5 rad/s toward a far target on the horizon: the box slides down the image, the
+    setpoint (pitch-compensated, its rate from the gyro) slides with it: e_h and de_h stay ~0."""
+    c = make("paper", pitch_accel_mps2=0.0)
+    cmd = None
+    for i in range(30):
+        t = i * 0.01
+        theta = -0.2 + 0.5 * t
+        R = quat_to_rot(quat_from_euler_zyx(0.0, theta, 0.0))
+        uv = CAM.project_ned(np.array([1000.0, 0.0, 0.0]), np.zeros(3), R)[0]
+        cmd = c.step(est(uv[0], uv[1], t), ImuSample(t, np.array([0.0, 0.5, 0.0]), quat_from_euler_zyx(0, theta, 0)), t)
+    assert abs(cmd.info["e_h_px"]) < 1e-6
+    assert abs(cmd.info["de_h_pxps"]) < 5.0  # vs f_y * 0.5 = 260 px/s of image motion

@@ -14,6 +14,7 @@ Loop (all in PX4 frames: world NED, body FRD):
   true box is the detection;
 * tracker: the real companion.tracking.Tracker (EKF predicted at IMU rate with the gyro, updated per
   frame), or ``--tracker hold`` (the last box, held);
+* IMU: the true rates and attitude with the profile's sim noise (gyro, attitude);
 * controller: companion.control.VisualController at the profile's rate, its command through
   companion.control.limits.sanitize, as in the app.
 
@@ -190,10 +191,11 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
     held = {"box": box0, "t": 0.0, "seq": 0}
     pending = []  # (t_capture, detection box or None, seq), delivered ``latency`` after capture
     n_frames = n_in = n_tracked = n_ctrl = 0
-    dist, speeds, tilts, log = [], [], [], []
+    dist, speeds, tilts, log, thrusts = [], [], [], [], []
     t, next_ctrl, next_cam, seq = 0.0, 0.0, dt_cam, 0
     cmd_q, cmd_th = quad.q.copy(), cc.hover_thrust_01
     collision = crashed = False
+    min_alt = math.inf
     while t < dur:
         if t >= next_cam - 1e-9:
             next_cam += dt_cam
@@ -210,7 +212,8 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
         if t >= next_ctrl - 1e-9:
             next_ctrl += dt_ctrl
             gyro = quad.w + rng.normal(0, prof.sim.gyro_noise_radps, 3)
-            imu = ImuSample(t, gyro, quad.q)
+            dq = np.array([1.0, *rng.normal(0, 0.5 * prof.sim.attitude_noise_rad, 3)])  # small-angle noise
+            imu = ImuSample(t, gyro, quat_normalize(quat_mul(quad.q, dq)))
             if trk is not None:
                 est = trk.predict(t, gyro)
             else:
@@ -223,6 +226,7 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
             cmd = sanitize(raw, cc.thrust_min_01, cc.thrust_max_01, cc.tilt_max_deg)
             if cmd is not None:
                 cmd_q, cmd_th = np.asarray(cmd.q_frd_to_ned), cmd.thrust_01
+            thrusts.append(cmd_th)
             if log_every and int(round(t / dt_ctrl)) % log_every == 0:
                 log.append({"t": round(t, 2), "state": est.state.value, "p": quad.p.round(2).tolist(),
                             "v": round(float(np.linalg.norm(quad.v)), 2), "thrust": round(cmd_th, 4),
@@ -245,6 +249,7 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
             collision = True
         if -quad.p[2] < 0.05:
             crashed = True
+        min_alt = min(min_alt, float(-quad.p[2]))
     dist = np.array(dist)
     last = dist[-int(5.0 / dt_phys):]
     return {
@@ -252,7 +257,8 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
         "in_view_frac": n_in / max(n_frames, 1), "tracked_frac": n_tracked / max(n_ctrl, 1),
         "min_dist_m": float(dist.min()), "final_dist_m": float(dist[-1]), "last5s_mean_dist_m": float(last.mean()),
         "last5s_std_dist_m": float(last.std()), "max_speed_mps": float(max(speeds)), "max_tilt_deg": float(max(tilts)),
-        "final_alt_m": float(-quad.p[2]), "collision": collision, "crashed": crashed, "log": log,
+        "final_alt_m": float(-quad.p[2]), "min_alt_m": min_alt,
+        "thrust_std": float(np.std(thrusts)), "thrust_step_rms": float(np.sqrt(np.mean(np.diff(thrusts) ** 2))), "collision": collision, "crashed": crashed, "log": log,
     }
 
 

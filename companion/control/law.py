@@ -7,6 +7,8 @@ Symbols follow the paper.  The law itself is written in the paper's frames — b
 * setpoint            s_x = c_x,  s_y = c_y + f_y tan(theta_frd)      (px; c = principal point,
                       = (W/2, H/2) for the shipped profiles; theta_frd is PX4's pitch, + nose-up)
 * errors              e_w = s_x - p_x,  e_h = s_y - p_y               (px; target left / above -> > 0)
+                      de/dt = ds/dt - dp/dt: dp/dt by differencing the (predicted) box with the
+                      real dt, ds_y/dt from the gyro (:func:`setpoint_rate`)
 * forward accel.      a_hat^t = beta a_hat^{t-1} + (1 - beta) a_bar    (m/s^2)
 * body accel. (FLU)   a = [a_hat, k_pphi e_w + k_dphi de_w, k_ptau e_h + k_dtau de_h]
 * desired force (ENU) f_d = m (R a + [0, 0, g])                       (N; g compensates gravity)
@@ -69,6 +71,15 @@ def pitch_compensated_setpoint(camera: PinholeCamera, theta_frd_rad: float) -> t
     """(s_x, s_y) in px.  Pitching nose-down (theta_frd < 0) moves the setpoint up, so that a
     target on the horizon gives no vertical error: s_y = c_y + f_y tan(theta_frd)."""
     return camera.cx_px, camera.cy_px + camera.fy_px * math.tan(theta_frd_rad)
+
+
+def setpoint_rate(camera: PinholeCamera, roll_rad: float, theta_frd_rad: float, gyro_frd_radps) -> float:
+    """ds_y/dt (px/s) from the gyro: f_y sec^2(theta) dtheta/dt, dtheta/dt = q cos(phi) - r sin(phi)
+    (ZYX Euler rates).  Differentiating s_y through the attitude estimate instead would turn its
+    noise (PX4 attitude jitter x f_y / dt) into thrust jitter through k_dtau."""
+    theta_dot = gyro_frd_radps[1] * math.cos(roll_rad) - gyro_frd_radps[2] * math.sin(roll_rad)
+    c = math.cos(theta_frd_rad)
+    return camera.fy_px * theta_dot / (c * c)
 
 
 def image_errors(s_xy: tuple[float, float], p_xy: np.ndarray) -> tuple[float, float]:

@@ -72,7 +72,7 @@ class VisualController:
         self.standoff.reset()
 
     def _reset_derivatives(self) -> None:
-        self._e_prev: tuple[float, float] | None = None
+        self._e_prev: tuple[float, float] | None = None  # previous box centre (px) and its rate
         self._de = (0.0, 0.0)
 
     # ------------------------------------------------------------------ helpers
@@ -104,6 +104,10 @@ class VisualController:
         if not (math.isfinite(t_s) and q.shape == (4,) and np.all(np.isfinite(q)) and np.linalg.norm(q) > 1e-6):
             self._state_last = None
             return self._level(t_s, "fallback", "imu attitude or time not finite")
+        gyro = np.asarray(imu.gyro_frd_radps, dtype=float)
+        if gyro.shape != (3,) or not np.all(np.isfinite(gyro)):
+            self._state_last = None
+            return self._level(t_s, "fallback", "imu gyro not finite", q)
         roll, theta_frd, yaw_ned = euler_zyx_from_quat(q)
         self._yaw_ned_last = yaw_ned
 
@@ -132,12 +136,15 @@ class VisualController:
         s = law.pitch_compensated_setpoint(self.camera, theta_frd)
         p = estimate.centre_px
         e_w, e_h = law.image_errors(s, p)
+        # de/dt = ds/dt - dp/dt: the box by differencing (real dt, low-passed), s_y from the gyro
         if self._e_prev is None:
-            de_w, de_h = 0.0, 0.0
+            dp_x, dp_y = 0.0, 0.0
         else:
-            de_w = law.filtered_derivative(self._e_prev[0], e_w, self._de[0], dt, cfg.derivative_filter_s)
-            de_h = law.filtered_derivative(self._e_prev[1], e_h, self._de[1], dt, cfg.derivative_filter_s)
-        self._e_prev, self._de = (e_w, e_h), (de_w, de_h)
+            dp_x = law.filtered_derivative(self._e_prev[0], float(p[0]), self._de[0], dt, cfg.derivative_filter_s)
+            dp_y = law.filtered_derivative(self._e_prev[1], float(p[1]), self._de[1], dt, cfg.derivative_filter_s)
+        self._e_prev, self._de = (float(p[0]), float(p[1])), (dp_x, dp_y)
+        ds_y = 0.0 if restart else law.setpoint_rate(self.camera, roll, theta_frd, gyro)
+        de_w, de_h = -dp_x, ds_y - dp_y
 
         # ---- forward push a_bar
         info: dict = {}
