@@ -180,3 +180,12 @@ def test_cap_keeps_the_gated_proposals_first(profile):
     c = d.boxes_xywh_px[:, :2] + d.boxes_xywh_px[:, 2:] / 2
     assert np.all(np.abs(c[:, 0] - 150) <= 3 * 60) and np.all(np.abs(c[:, 1] - 85) <= 3 * 50)
     assert iou_xywh(box[None], d.boxes_xywh_px).max() >= 0.8
+
+
+def test_degenerate_frames_give_defined_results(perception):
+    for shape in [(1, 1, 3), (7, 300, 3), (600, 20, 3)]:
+        img = np.random.default_rng(0).integers(0, 255, shape).astype(np.uint8)
+        d = perception.process(Frame(t_s=0.0, seq=0, image_bgr=img), np.array([-5, -5, 10, 10.0]))
+        assert d.boxes_xywh_px.shape[1] == 4 and d.features.shape == (len(d), 496)
+        assert d.target_feature is not None
+        assert perception.process(Frame(t_s=0.0, seq=1, image_bgr=img), np.array([np.nan, 0, 1, 1.0])).target_feature is None

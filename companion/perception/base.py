@@ -161,7 +161,13 @@ class DetectorPerception:
         refeed = mask is not None and self.masked_refeed
         if refeed:
             images.append(masked_copy(img, mask, self.detector.mask_fill_bgr))
-        raws = self.detector.detect(images, prior_box_xywh_px=mask, need_boxes=[True, False][: len(images)])
+        try:
+            raws = self.detector.detect(images, prior_box_xywh_px=mask, need_boxes=[True, False][: len(images)])
+        except PerceptionError:
+            raise
+        except Exception as e:  # cv2.error, RuntimeError (torch / onnxruntime), ValueError: one clear error type
+            raise PerceptionError(f"frame {frame.seq} ({img.shape[1]}x{img.shape[0]}): {self.name}: "
+                                  f"{type(e).__name__}: {str(e)[:300]}") from e
         live = raws[0]
         boxes = np.asarray(live.boxes_xywh_px, np.float32).reshape(-1, 4)
         scores = np.asarray(live.scores, np.float32).reshape(-1)

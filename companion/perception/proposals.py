@@ -100,6 +100,8 @@ class ProposalGenerator:
 
     def _at_scale(self, bgr: np.ndarray, long_side: int) -> tuple[np.ndarray, np.ndarray]:
         h, w = bgr.shape[:2]
+        if min(h, w) < 8:  # MSER needs a few pixels; nothing to propose in a sliver
+            return np.zeros((0, 4), np.float32), np.zeros((0,), np.float32)
         s = min(1.0, long_side / max(h, w))
         small = bgr
         if s < 1.0:
