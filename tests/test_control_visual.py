@@ -231,3 +231,17 @@ def test_pitching_at_a_far_target_gives_no_vertical_error_rate():
         cmd = c.step(est(uv[0], uv[1], t), ImuSample(t, np.array([0.0, 0.5, 0.0]), quat_from_euler_zyx(0, theta, 0)), t)
     assert abs(cmd.info["e_h_px"]) < 1e-6
     assert abs(cmd.info["de_h_pxps"]) < 5.0  # vs f_y * 0.5 = 260 px/s of image motion
+
+
+def test_a_reused_estimate_is_carried_by_the_rotation():
+    """The app reuses the last estimate when the tracker is busy: pitching at q, the stale box is
+    moved by the rotation flow to now, so e_h equals the fresh box's (far target on the horizon)."""
+    q_rate, theta0, t_est, t_now = 0.4, -0.1, 1.0, 1.05
+    R0 = quat_to_rot(quat_from_euler_zyx(0.0, theta0, 0.0))
+    uv0 = CAM.project_ned(np.array([1000.0, 0.0, 0.0]), np.zeros(3), R0)[0]
+    theta1 = theta0 + q_rate * (t_now - t_est)
+    c = make("paper", pitch_accel_mps2=0.0)
+    stale = c.step(est(uv0[0], uv0[1], t_est), ImuSample(t_now, np.array([0.0, q_rate, 0.0]),
+                                                         quat_from_euler_zyx(0, theta1, 0)), t_now)
+    assert math.isclose(stale.info["estimate_age_s"], 0.05)
+    assert abs(stale.info["e_h_px"]) < 0.5  # uncompensated: f * 0.02 rad = 10 px

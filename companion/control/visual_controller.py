@@ -14,6 +14,8 @@ an :class:`AttitudeThrust` for PX4 (q FRD->NED, thrust 0..1).  What it promises:
 * LOST, IDLE or no estimate: level at hover thrust on the current heading (source "level-out").
 * Non-finite IMU / estimate / result: the same level/hover command with source "fallback" and
   ``info["reason"]``; nothing non-finite ever leaves ``step``.
+* A stale estimate (estimate.t_s < t_s: the app reused it) is carried to t_s by the rotation flow
+  of the current gyro (at most derivative_reset_dt_s).
 * The error derivatives restart (value 0) on the first step, on any track-state change (so a
   re-acquisition never spikes) and after a gap longer than derivative_reset_dt_s.
 
@@ -135,6 +137,13 @@ class VisualController:
         psi = yaw_of_rot(R_enu)
         s = law.pitch_compensated_setpoint(self.camera, theta_frd)
         p = estimate.centre_px
+        # A reused estimate (the app skips predict while the tracker is busy) shows the box where
+        # it was at estimate.t_s: carry it to now with the camera's rotation flow (the gyro), as the
+        # tracker's own prediction would, so that it stays consistent with the gyro-based ds_y/dt.
+        age = min(max(t_s - float(estimate.t_s), 0.0), cfg.derivative_reset_dt_s) if math.isfinite(estimate.t_s) else 0.0
+        if age > 1e-4:
+            du, dv = self.camera.rotation_flow_pxps(p[0], p[1], self.camera.gyro_frd_to_cam(gyro))
+            p = np.array([p[0] + float(du) * age, p[1] + float(dv) * age])
         e_w, e_h = law.image_errors(s, p)
         # de/dt = ds/dt - dp/dt: the box by differencing (real dt, low-passed), s_y from the gyro
         if self._e_prev is None:
@@ -208,6 +217,6 @@ class VisualController:
             "de_w_pxps": de_w, "de_h_pxps": de_h, "a_bar_mps2": a_bar, "a_theta_mps2": self.a_theta,
             "a_y_mps2": float(a[1]), "a_z_mps2": float(a[2]), "tau_d_N": tau_d, "psi_rad": psi,
             "psi_d_rad": psi_d, "yaw_offset_rad": yaw_off, "theta_frd_rad": theta_frd,
-            "tilt_d_deg": math.degrees(tilt_rad(q_d)), "derivative_restart": restart,
+            "tilt_d_deg": math.degrees(tilt_rad(q_d)), "derivative_restart": restart, "estimate_age_s": age,
         })
         return AttitudeThrust(t_s=t_s, q_frd_to_ned=q_d, thrust_01=thrust, source="visual", info=info)
