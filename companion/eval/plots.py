@@ -8,6 +8,8 @@ import numpy as np
 
 from companion.eval.metrics import THRESHOLDS
 
+_STYLES = ("-", "--", ":")  # the default colour cycle has 10 colours: more curves change style
+
 
 def _fig():
     import matplotlib
@@ -21,8 +23,8 @@ def _fig():
 def success_plot(mean: dict[str, dict], path: Path, title: str = "Success plot") -> None:
     plt = _fig()
     fig, ax = plt.subplots(figsize=(6, 4.5), dpi=110)
-    for name, m in sorted(mean.items(), key=lambda kv: -kv[1].get("success_auc", 0)):
-        ax.plot(THRESHOLDS, m["success_curve"], label=f"{name} [{m['success_auc']:.3f}]")
+    for k, (name, m) in enumerate(sorted(mean.items(), key=lambda kv: -kv[1].get("success_auc", 0))):
+        ax.plot(THRESHOLDS, m["success_curve"], ls=_STYLES[(k // 10) % 3], label=f"{name} [{m['success_auc']:.3f}]")
     ax.set_xlabel("IoU threshold")
     ax.set_ylabel("success rate")
     ax.set_xlim(0, 1)
@@ -38,9 +40,9 @@ def success_plot(mean: dict[str, dict], path: Path, title: str = "Success plot")
 def precision_plot(mean: dict[str, dict], path: Path, title: str = "Precision plot") -> None:
     plt = _fig()
     fig, ax = plt.subplots(figsize=(6, 4.5), dpi=110)
-    for name, m in sorted(mean.items(), key=lambda kv: -kv[1].get("precision_20px", 0)):
+    for k, (name, m) in enumerate(sorted(mean.items(), key=lambda kv: -kv[1].get("precision_20px", 0))):
         c = m["precision_curve"]
-        ax.plot(np.arange(len(c)), c, label=f"{name} [{m['precision_20px']:.3f}]")
+        ax.plot(np.arange(len(c)), c, ls=_STYLES[(k // 10) % 3], label=f"{name} [{m['precision_20px']:.3f}]")
     ax.axvline(20, color="k", lw=0.5, ls=":")
     ax.set_xlabel("centre error threshold (px)")
     ax.set_ylabel("precision")
