@@ -21,13 +21,16 @@ def _sim(tmp_path, scenario, duration, *extra):
     assert f"report: {out}/report.json" in r.stdout
     rep = json.loads((out / "report.json").read_text())
     assert (out / "flight.png").stat().st_size > 10_000
+    # the app's transitions, so that a failed assertion says why (watchdog, stale telemetry, lost, ...)
+    rep["_transitions"] = [json.loads(x)["v"][1:] for x in (out / "app.jsonl").read_text().splitlines()
+                           if '"kind": "state"' in x]
     return rep
 
 
 def _common(rep):
     assert rep["engaged"], rep
     assert rep["target_in_view_fraction"] >= 0.95, ("target in view", rep)
-    assert rep["offboard_time_fraction"] >= 0.90, ("offboard", rep)
+    assert rep["offboard_time_fraction"] >= 0.90, ("offboard", rep["offboard_time_fraction"], rep["_transitions"])
     assert not rep["collided"] and not rep["crashed"], ("collision", rep)
     assert rep["setpoint_rate_hz_median"] > 50, ("setpoint rate", rep)
     assert rep["frames_processed"] > 0.5 * rep["frames_rendered_in_flight"], ("frames", rep)

@@ -38,6 +38,12 @@ def run(args: argparse.Namespace) -> int:
     if args.duration <= 0:
         print("companion sim: --duration must be > 0")
         return 2
+    import os
+
+    try:  # the app and the simulated autopilot (the peer does the same) outrank the renderer
+        os.setpriority(os.PRIO_PROCESS, 0, -10)
+    except OSError:
+        pass  # not permitted: default priority
     profile = args.profile or default_profile(args.scenario)
     out = args.out or f"runs/sim-{args.scenario}"
     try:

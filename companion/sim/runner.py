@@ -182,6 +182,11 @@ def sim_profile(profile, *, mav_port: int, frame_port: int, perception: str, wid
                 ov[f"controller.standoff.{name}"] = getattr(cc.standoff, name) * k
         ov["controller.standoff.size_noise_px"] = cc.standoff.size_noise_px * sx
     if perception == "oracle":
+        # oracle = the true box (+ the profile's noise) as the tracker's input, to test control alone:
+        # the pixel template layer would re-estimate that box from the image, so it is switched off.
+        ov["tracker.lambda_template"] = 0.0
+        ov["tracker.template_backend"] = "off"
+        ov["tracker.template_carry"] = False
         ov["perception.backend"] = "oracle"
         ov["perception.oracle_noise_px"] = profile.perception.oracle_noise_px * sx
     return profile.with_overrides(ov)
