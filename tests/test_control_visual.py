@@ -179,10 +179,20 @@ def test_coasting_decays_push_and_bounds_lateral():
 
 
 def test_standoff_pushes_when_small_and_backs_off_when_large():
-    far = run(make("standoff"), lambda t: est(CX, CY, t, h=40, seq=int(t * 100)), n=10)
-    near = run(make("standoff"), lambda t: est(CX, CY, t, h=400, seq=int(t * 100)), n=10)
-    at = run(make("standoff"), lambda t: est(CX, CY, t, h=0.35 * 544, seq=int(t * 100)), n=10)
+    # 1 s: past the push's ramp-in (accel_filter_s)
+    far = run(make("standoff"), lambda t: est(CX, CY, t, h=40, seq=int(t * 100)), n=100)
+    near = run(make("standoff"), lambda t: est(CX, CY, t, h=400, seq=int(t * 100)), n=100)
+    at = run(make("standoff"), lambda t: est(CX, CY, t, h=0.35 * 544, seq=int(t * 100)), n=100)
     assert far.info["a_bar_mps2"] > 0.5 and near.info["a_bar_mps2"] < -0.1 and abs(at.info["a_bar_mps2"]) < 1e-6
+
+
+def test_standoff_push_ramps_in_from_zero():
+    """No pitch jolt when OFFBOARD engages: the first command has no forward push, then it ramps."""
+    c = make("standoff")
+    first = c.step(est(CX, CY, 0.0, h=40, seq=0), imu(0.0), 0.0)
+    assert abs(first.info["a_bar_mps2"]) < 1e-9
+    pushes = [c.step(est(CX, CY, 0.01 * i, h=40, seq=i), imu(0.01 * i), 0.01 * i).info["a_bar_mps2"] for i in range(1, 100)]
+    assert all(b >= a - 1e-9 for a, b in zip(pushes, pushes[1:])) and pushes[-1] > 0.5
 
 
 def test_standoff_brakes_on_fast_growth():

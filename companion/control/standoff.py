@@ -118,7 +118,11 @@ class StandoffRegulator:
         # away a small box's noisy growth rate would be amplified into pitch jitter
         a = c.gain_rate_mps * (eta_ref - eta) / max(rho, RHO_GAIN_MIN)
         a = min(max(a, -c.accel_max_mps2), c.accel_max_mps2)
-        if self._a is not None and self._t is not None and c.accel_filter_s > 0.0:
+        if c.accel_filter_s > 0.0:
+            if self._a is None or self._t is None:
+                # the push starts from zero and ramps in over accel_filter_s: no pitch jolt on the
+                # first tick after OFFBOARD engages or after a reset (measured: -6 deg before this)
+                self._a, self._t = 0.0, t_s
             k = min(1.0, max(0.0, t_s - self._t) / (c.accel_filter_s + 1e-12))
             a = self._a + k * (a - self._a)
         self._a, self._t = a, t_s
