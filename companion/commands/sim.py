@@ -22,6 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--render", choices=("demand", "all"), default="demand",
                    help="demand (default): skip camera ticks while the app has not taken the last frame "
                         "(saves the CPU its perception needs); all: render every tick of sim.camera_rate_hz")
+    p.add_argument("--record", default=None, metavar="DIR", help="record the flight for `companion replay` (as `companion run --record`)")
+    p.add_argument("--no-liveview", action="store_true", help="no live view / JSON API server during the flight")
     p.add_argument("--width", type=int, default=None, help="frame width (intrinsics scaled; default the profile's)")
     p.add_argument("--height", type=int, default=None, help="frame height")
     p.set_defaults(func=run)
@@ -29,6 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from companion.config import ProfileError
+    from companion.operator.recorder import RecorderError
     from companion.sim.runner import run_sim
     from companion.sim.scenarios import default_profile
 
@@ -49,9 +52,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         rep = run_sim(profile, args.scenario, duration_s=args.duration, seed=args.seed, out_dir=out,
                       perception=args.perception, video=not args.no_video, width=args.width, height=args.height,
-                      render=args.render)
+                      render=args.render, record_dir=args.record, liveview=not args.no_liveview)
     except ProfileError as e:
         print("\n".join(e.lines()))
+        return 2
+    except RecorderError as e:
+        print(f"companion sim: recording: {e}")
         return 2
     keys = ("offboard_time_fraction", "target_in_view_fraction", "tracked_fraction", "mean_iou",
             "image_error_px_median", "distance_m_initial", "distance_m_final", "distance_m_min", "speed_mps_max",

@@ -220,7 +220,8 @@ def _build_app(profile, inbox, observers):
 
 def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed: int = 0, out_dir="sim_out",
             perception: str = "pipeline", video: bool = True, width: int | None = None, height: int | None = None,
-            engage_timeout_s: float = 45.0, render: str = "demand", echo=print) -> dict:
+            engage_timeout_s: float = 45.0, render: str = "demand", record_dir: str | None = None,
+            liveview: bool = True, echo=print) -> dict:
     from companion.config import load_profile, profile_to_toml
     from companion.io.prompt import PointPrompt, PromptInbox
     from companion.sim import scenarios
@@ -244,6 +245,11 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
     obs = _Observer(rec, vid)
     inbox = PromptInbox((prof.camera.width_px, prof.camera.height_px))
     app = _build_app(prof, inbox, [obs])
+    # the operator side, as in `companion run`: live view + JSON API (any free port), optional recording
+    from companion.operator import attach_operator
+
+    op = attach_operator(app, prof if liveview else prof.with_overrides({"prompt.liveview_enabled": False}),
+                         record_dir=record_dir, argv=sys.argv)
     echo(f"companion sim: scenario {scenario} (seed {seed}), profile {profile_name}, perception {perception}, "
          f"camera {prof.camera.width_px}x{prof.camera.height_px} rendered at {prof.sim.camera_rate_hz:g} Hz "
          f"(sim.camera_rate_hz: below the camera's 60 Hz, as the renderer and the app share 2 cores here), "
@@ -260,6 +266,14 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
     peer_gone: list = []
 
     async def main() -> None:
+        async with op:
+            if op.server is not None:
+                echo(f"  live view: {op.server.url}")
+            if record_dir:
+                echo(f"  recording to {record_dir}")
+            await _fly()
+
+    async def _fly() -> None:
         run_task = asyncio.ensure_future(app.run())
         t_last = 0.0
         stop_at = None
