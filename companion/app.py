@@ -367,7 +367,7 @@ class App(AppWorkers, AppOffboard):
                     self._pending_point = (p.x_px, p.y_px)
             elif isinstance(p, BoxPrompt):
                 frame = self._frame
-                with self._tracker_lock:
+                with self._tracker_guard():
                     est = self.tracker.select_box(np.asarray(p.box_xywh_px, float), self._dets,
                                                   **self._image_kw(self.tracker.select_box, frame))
                 self._selected = est.state != TrackState.IDLE

@@ -14,6 +14,7 @@ A mixin of :class:`companion.app.App` (split out to keep each module small).  Wh
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import inspect
 import logging
 import threading
@@ -37,6 +38,12 @@ class AppWorkers:
         except (TypeError, ValueError):
             takes = False
         return {"image_bgr": frame.image_bgr} if takes else {}
+
+    def _tracker_guard(self):
+        """The app lock around a tracker call that may be slow (update, select_*, mask_box) -- or
+        none when the tracker is safe to ``predict`` concurrently (its own lock, held sub-ms): holding
+        the app lock across its pixel work would make the IMU-rate predict skip (``predict_skipped``)."""
+        return contextlib.nullcontext() if getattr(self.tracker, "concurrent_predict", False) else self._tracker_lock
 
     def _start_threads(self) -> None:
         self._threads = [threading.Thread(target=self._watchdog, name="companion-watchdog", daemon=True)]
@@ -136,7 +143,7 @@ class AppWorkers:
                 continue
             mask = None
             if trk is not None and self._selected:
-                with self._tracker_lock:
+                with self._tracker_guard():
                     mask = trk.mask_box()
             try:
                 dets = per.process(frame, mask)
@@ -152,8 +159,10 @@ class AppWorkers:
             est = None
             try:
                 with self._tracker_lock:
-                    if self._pending_point is not None:
-                        (x, y), self._pending_point = self._pending_point, None
+                    point, self._pending_point = self._pending_point, None
+                with self._tracker_guard():
+                    if point is not None:
+                        x, y = point
                         est = trk.select_point(dets, x, y, **self._image_kw(trk.select_point, frame))
                         self._selected = est.state != TrackState.IDLE
                         log.info("target selected at (%.0f, %.0f): %s", x, y, est.state.value)

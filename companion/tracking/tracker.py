@@ -13,7 +13,14 @@ re-acquired; the search gate widens (COASTING) and disappears (LOST), so re-acqu
 appearance.  Bad inputs (no boxes, NaN boxes, a prompt outside the image) give defined results.
 
 Threading: ``predict`` runs at IMU rate on the app's loop thread, ``update`` on the perception
-worker; a lock makes each call atomic.  Both are O(N) numpy over the N boxes.
+worker.  The state lock is held only for sub-millisecond sections: ``update`` is two-phase -- a
+short locked snapshot (advance to the frame's time, the prior box), the heavy pixel work of the
+template layer (CSRT / NCC locate, learn, start) with the state lock RELEASED (serialised by a
+second lock, ``_pix_lock``, that ``predict`` never takes), then a short locked commit
+(association + EKF update, recomputed from the state as it is then, so predicts that ran
+meanwhile are accounted for by the lag below).  A ``select``/``release`` during the pixel work
+drops that update's commit.  ``concurrent_predict = True`` tells the app it need not hold its own
+lock around ``update`` (it would stall the IMU-rate ``predict`` again).
 
 Latency: ``predict`` has usually taken the state PAST a frame's capture time ``t_s`` when its
 detections arrive (render/camera + perception time).  The frame is compared and fused at its
@@ -54,6 +61,8 @@ class Tracker:
     acts when the caller passes the frame (``select_point/select_box/update(..., image_bgr=...)``).
     """
 
+    concurrent_predict = True  # predict() never waits for the pixel work of update()/select_*()
+
     def __init__(self, cfg, camera: PinholeCamera | None = None, refiner="auto"):
         self.cfg = cfg
         self.camera = camera
@@ -62,11 +71,14 @@ class Tracker:
 
             refiner = build_template_layer(cfg)
         self.refiner = refiner
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the filter state: held for sub-ms sections only
+        self._pix_lock = threading.Lock()  # the template layer's pixel work; order: _pix_lock -> _lock
+        self._gen = 0  # bumped by every reset: an update that straddles a select/release is dropped
         self._reset()
 
     # ------------------------------------------------------------------ helpers
     def _reset(self) -> None:
+        self._gen = getattr(self, "_gen", 0) + 1
         self.ekf = BoxEkf(self.cfg.ekf, self.camera)
         self.memory = AppearanceMemory(self.cfg.memory_alpha)
         self.state = TrackState.IDLE
@@ -93,7 +105,7 @@ class Tracker:
             measured_box_xywh_px=None if self._measured is None else self._measured.copy(),
             frame_seq=self._frame_seq, since_update_s=since)
 
-    def _start(self, box: np.ndarray, t_s: float, feature, frame_seq: int, image=None) -> TargetEstimate:
+    def _start(self, box: np.ndarray, t_s: float, feature, frame_seq: int) -> TargetEstimate:
         self.ekf.init(box)
         self.memory.reset(feature)
         self._t = self._t_update = float(t_s)
@@ -102,9 +114,15 @@ class Tracker:
         self._frame_seq = int(frame_seq)
         self._score = 0.0
         self.state = TrackState.TRACKING
-        if self.refiner is not None and image is not None:
-            self.refiner.start(image, box)
         return self._estimate()
+
+    def _start_refiner(self, image, box, gen: int) -> None:
+        """Outside the state lock, under ``_pix_lock``: the template layer's (slow) initialisation."""
+        if self.refiner is None:
+            return
+        self.refiner.ready = False  # never locate with the previous target's model
+        if image is not None and box is not None and gen == self._gen:
+            self.refiner.start(image, box)
 
     def _advance(self, t_s: float, gyro) -> None:
         if self._t is None or not math.isfinite(t_s):
@@ -139,43 +157,56 @@ class Tracker:
     # ------------------------------------------------------------------ protocol
     def select_point(self, detections: Detections, x_px: float, y_px: float, image_bgr=None) -> TargetEstimate:
         """Start on the box whose centre is nearest the point (IDLE if none / point outside)."""
-        with self._lock:
-            self._reset()
-            t = float(detections.t_s)
-            w, h = detections.image_size_wh_px
-            if not (math.isfinite(x_px) and math.isfinite(y_px)) or not (0 <= x_px < w and 0 <= y_px < h):
-                return self._estimate(t)
-            boxes = np.asarray(detections.boxes_xywh_px, dtype=float).reshape(-1, 4)
-            ok = valid_boxes(boxes)
-            if not ok.any():
-                return self._estimate(t)
-            c = boxes[:, :2] + 0.5 * boxes[:, 2:]
-            d = np.where(ok, np.hypot(c[:, 0] - x_px, c[:, 1] - y_px), np.inf)
-            i = int(np.argmin(d))
-            feat = detections.features[i] if detections.features is not None else None
-            return self._start(boxes[i].copy(), t, feat, detections.frame_seq, image_bgr)
+        with self._pix_lock:
+            with self._lock:
+                est, box, gen = self._select_point(detections, x_px, y_px)
+            self._start_refiner(image_bgr, box, gen)
+            return est
+
+    def _select_point(self, detections, x_px, y_px):
+        self._reset()
+        t = float(detections.t_s)
+        w, h = detections.image_size_wh_px
+        if not (math.isfinite(x_px) and math.isfinite(y_px)) or not (0 <= x_px < w and 0 <= y_px < h):
+            return self._estimate(t), None, self._gen
+        boxes = np.asarray(detections.boxes_xywh_px, dtype=float).reshape(-1, 4)
+        ok = valid_boxes(boxes)
+        if not ok.any():
+            return self._estimate(t), None, self._gen
+        c = boxes[:, :2] + 0.5 * boxes[:, 2:]
+        d = np.where(ok, np.hypot(c[:, 0] - x_px, c[:, 1] - y_px), np.inf)
+        i = int(np.argmin(d))
+        feat = detections.features[i] if detections.features is not None else None
+        box = boxes[i].copy()
+        return self._start(box, t, feat, detections.frame_seq), box, self._gen
 
     def select_box(self, box_xywh_px: np.ndarray, detections: Detections | None = None, image_bgr=None) -> TargetEstimate:
         """Start on a given box; its appearance is the best-overlapping detection's feature."""
-        with self._lock:
-            self._reset()
-            box = _box_or_none(box_xywh_px)
-            t = float(detections.t_s) if detections is not None else 0.0
-            if box is None:
-                return self._estimate(t)
-            feat = None
-            seq = -1
-            if detections is not None:
-                seq = detections.frame_seq
-                if detections.features is not None and len(detections):
-                    ious = iou_one_to_many(box, detections.boxes_xywh_px)
-                    j = int(np.argmax(ious))
-                    if ious[j] >= 0.3:
-                        feat = detections.features[j]
-                if detections.target_feature is not None and _box_or_none(detections.mask_box_xywh_px) is not None:
-                    if iou_one_to_many(box, detections.mask_box_xywh_px)[0] >= 0.5:
-                        feat = detections.target_feature
-            return self._start(box, t, feat, seq, image_bgr)
+        with self._pix_lock:
+            with self._lock:
+                est, box, gen = self._select_box(box_xywh_px, detections)
+            self._start_refiner(image_bgr, box, gen)
+            return est
+
+    def _select_box(self, box_xywh_px, detections):
+        self._reset()
+        box = _box_or_none(box_xywh_px)
+        t = float(detections.t_s) if detections is not None else 0.0
+        if box is None:
+            return self._estimate(t), None, self._gen
+        feat = None
+        seq = -1
+        if detections is not None:
+            seq = detections.frame_seq
+            if detections.features is not None and len(detections):
+                ious = iou_one_to_many(box, detections.boxes_xywh_px)
+                j = int(np.argmax(ious))
+                if ious[j] >= 0.3:
+                    feat = detections.features[j]
+            if detections.target_feature is not None and _box_or_none(detections.mask_box_xywh_px) is not None:
+                if iou_one_to_many(box, detections.mask_box_xywh_px)[0] >= 0.5:
+                    feat = detections.target_feature
+        return self._start(box, t, feat, seq), box, self._gen
 
     def predict(self, t_s: float, gyro_frd_radps: np.ndarray | None) -> TargetEstimate:
         with self._lock:
@@ -198,75 +229,95 @@ class Tracker:
             self._reset()
 
     def update(self, detections: Detections, image_bgr=None) -> TargetEstimate:
-        """Associate one frame's detections; ``image_bgr`` feeds the optional template layer."""
-        with self._lock:
-            if self.state == TrackState.IDLE:
-                return self._estimate(detections.t_s)
-            cfg = self.cfg
+        """Associate one frame's detections; ``image_bgr`` feeds the optional template layer.
+
+        Two-phase (see the module docstring): the template layer's pixel work runs with the state
+        lock released, so ``predict`` keeps running at IMU rate meanwhile."""
+        with self._pix_lock:
             t = float(detections.t_s)
-            self._advance(t, self._gyro)
-            lag = self._motion_since(t)  # the state is ahead of this frame: compare and fuse at t
-            pred = self.ekf.box
-            pred[:2] -= lag
-            boxes = np.asarray(detections.boxes_xywh_px, dtype=float).reshape(-1, 4)
-            feats = detections.features
-            if feats is not None and (np.ndim(feats) != 2 or len(feats) != len(boxes)):
-                feats = None
-            # Layer 4 (optional): the template's own estimate of the box in this frame.
-            tmpl_box, tmpl_conf = None, 0.0
-            lam_t = float(getattr(cfg, "lambda_template", 0.0))
-            use_tmpl = self.refiner is not None and image_bgr is not None and self.refiner.ready
+            with self._lock:  # phase 1: snapshot
+                if self.state == TrackState.IDLE:
+                    return self._estimate(t)
+                self._advance(t, self._gyro)
+                use_tmpl = self.refiner is not None and image_bgr is not None and self.refiner.ready
+                prior = None
+                if use_tmpl:
+                    if self.state != TrackState.TRACKING or self._last_box is None:
+                        prior = self.ekf.box
+                        prior[:2] -= self._motion_since(t)
+                    else:
+                        prior = self._last_box.copy()
+                gen = self._gen
+            # Phase 2, unlocked: layer 4, the template's own estimate of the box in this frame.
+            tmpl_box, tmpl_conf = (None, 0.0)
             if use_tmpl:
-                tmpl_box, tmpl_conf = self.refiner.locate(image_bgr, pred if self.state != TrackState.TRACKING or self._last_box is None else self._last_box)
-            s, terms = combined_scores(boxes, self._last_box, pred, self.memory.vector, feats,
-                                       cfg.lambda_iou, cfg.lambda_ekf, cfg.lambda_map)
-            if tmpl_box is not None and lam_t > 0 and len(boxes):
-                tt = lam_t * tmpl_conf * iou_one_to_many(tmpl_box, boxes)
-                s = s + tt
-                terms["template"] = tt
-            # Search gate: around the prediction while tracking, wider while coasting, none when lost.
-            factor = cfg.gate_centre_factor
-            if self.state == TrackState.COASTING:
-                factor *= 2.0
-            elif self.state == TrackState.LOST:
-                factor = 0.0
-            gate = centre_gate(boxes, pred, factor) if len(boxes) else np.zeros(0, bool)
-            s = np.where(gate, s, -np.inf)
-            thr = cfg.accept_score_min if self.state == TrackState.TRACKING else cfg.reacquire_score_min
-            best = int(np.argmax(s)) if len(s) else -1
-            chosen = None
-            if best >= 0 and np.isfinite(s[best]) and s[best] >= thr:
-                chosen = boxes[best].copy()
-                self._score = float(s[best])
-            self.last_terms = {k: (v[best] if best >= 0 and len(v) else 0.0) for k, v in terms.items()}
-            from_proposal = chosen is not None
-            if use_tmpl:
-                chosen = self.refiner.fuse(chosen, tmpl_box, tmpl_conf, self.state == TrackState.TRACKING)
-                if chosen is not None and not from_proposal:
-                    self._score = float(tmpl_conf)
-            if chosen is None:
-                if self.state == TrackState.TRACKING:
-                    self.state = TrackState.COASTING
-                self._advance(t, None)  # applies the timeout
-                self._measured = None
-                return self._estimate(t)
-            # Accepted: EKF update (the box moved forward to the state's time), appearance memory,
-            # template learning.
-            z = chosen.copy()
-            z[:2] += lag
-            self.ekf.update(z)
-            feat = None
-            if from_proposal and feats is not None:
-                feat = feats[best]
-            mb = _box_or_none(detections.mask_box_xywh_px)
-            if detections.target_feature is not None and mb is not None and iou_one_to_many(chosen, mb)[0] >= 0.3:
-                feat = detections.target_feature
-            self.memory.update(feat)
-            if use_tmpl:
-                self.refiner.learn(image_bgr, chosen)
-            self._last_box = chosen
-            self._measured = chosen.copy()
-            self._t_update = t
-            self._frame_seq = int(detections.frame_seq)
-            self.state = TrackState.TRACKING
-            return self._estimate(t)
+                tmpl_box, tmpl_conf = self.refiner.locate(image_bgr, prior)
+            with self._lock:  # phase 3: association + EKF update, atomic
+                if gen != self._gen or self.state == TrackState.IDLE:
+                    return self._estimate(t)  # released / re-selected meanwhile: drop this frame
+                est, learn_box = self._commit(detections, t, tmpl_box, tmpl_conf, use_tmpl)
+            if learn_box is not None:  # phase 4, unlocked: the template learns the fused box
+                self.refiner.learn(image_bgr, learn_box)
+            return est
+
+    def _commit(self, detections: Detections, t: float, tmpl_box, tmpl_conf: float, use_tmpl: bool):
+        """Under the state lock: score, choose, fuse; returns (estimate, box for the template to learn)."""
+        cfg = self.cfg
+        self._advance(t, self._gyro)
+        lag = self._motion_since(t)  # the state is ahead of this frame: compare and fuse at t
+        pred = self.ekf.box
+        pred[:2] -= lag
+        boxes = np.asarray(detections.boxes_xywh_px, dtype=float).reshape(-1, 4)
+        feats = detections.features
+        if feats is not None and (np.ndim(feats) != 2 or len(feats) != len(boxes)):
+            feats = None
+        lam_t = float(getattr(cfg, "lambda_template", 0.0))
+        s, terms = combined_scores(boxes, self._last_box, pred, self.memory.vector, feats,
+                                   cfg.lambda_iou, cfg.lambda_ekf, cfg.lambda_map)
+        if tmpl_box is not None and lam_t > 0 and len(boxes):
+            tt = lam_t * tmpl_conf * iou_one_to_many(tmpl_box, boxes)
+            s = s + tt
+            terms["template"] = tt
+        # Search gate: around the prediction while tracking, wider while coasting, none when lost.
+        factor = cfg.gate_centre_factor
+        if self.state == TrackState.COASTING:
+            factor *= 2.0
+        elif self.state == TrackState.LOST:
+            factor = 0.0
+        gate = centre_gate(boxes, pred, factor) if len(boxes) else np.zeros(0, bool)
+        s = np.where(gate, s, -np.inf)
+        thr = cfg.accept_score_min if self.state == TrackState.TRACKING else cfg.reacquire_score_min
+        best = int(np.argmax(s)) if len(s) else -1
+        chosen = None
+        if best >= 0 and np.isfinite(s[best]) and s[best] >= thr:
+            chosen = boxes[best].copy()
+            self._score = float(s[best])
+        self.last_terms = {k: (v[best] if best >= 0 and len(v) else 0.0) for k, v in terms.items()}
+        from_proposal = chosen is not None
+        if use_tmpl:
+            chosen = self.refiner.fuse(chosen, tmpl_box, tmpl_conf, self.state == TrackState.TRACKING)
+            if chosen is not None and not from_proposal:
+                self._score = float(tmpl_conf)
+        if chosen is None:
+            if self.state == TrackState.TRACKING:
+                self.state = TrackState.COASTING
+            self._advance(t, None)  # applies the timeout
+            self._measured = None
+            return self._estimate(t), None
+        # Accepted: EKF update (the box moved forward to the state's time), appearance memory.
+        z = chosen.copy()
+        z[:2] += lag
+        self.ekf.update(z)
+        feat = None
+        if from_proposal and feats is not None:
+            feat = feats[best]
+        mb = _box_or_none(detections.mask_box_xywh_px)
+        if detections.target_feature is not None and mb is not None and iou_one_to_many(chosen, mb)[0] >= 0.3:
+            feat = detections.target_feature
+        self.memory.update(feat)
+        self._last_box = chosen
+        self._measured = chosen.copy()
+        self._t_update = t
+        self._frame_seq = int(detections.frame_seq)
+        self.state = TrackState.TRACKING
+        return self._estimate(t), (chosen.copy() if use_tmpl else None)
