@@ -154,6 +154,11 @@ class StandoffConfig(_Section):
     kd_tau: NonNeg = 0.01
     accel_filter_s: NonNeg = 0.3  # low-pass on the stand-off push (pitch jitter from a noisy growth rate)
     view_margin_deg: NonNeg = 3.0  # forward push bounded so the pitch keeps the whole box this far inside the view
+    # Robustness to a loose / jumpy detector (defaults = off, the behaviour before they existed)
+    size_noise_rel: NonNeg = 0.0  # relative std of the measured box height (loose boxes: ~0.1-0.2)
+    size_gate_sigma: NonNeg = 0.0  # reject a box height this many sigmas off the ln-size prediction (0 = off)
+    size_gate_max_rejects: Annotated[int, Field(ge=1)] = 3  # consecutive rejects -> accept and restart the rate
+    speed_model_leak_per_s: NonNeg = 0.0  # model-free speed bound: v' = a_cmd - leak v, push <= leak v_max + (v_max - v)/1 s; 0 = off
 
 
 class ControllerConfig(_Section):
@@ -180,6 +185,12 @@ class ControllerConfig(_Section):
     lateral_accel_max_mps2: Pos = 3.0  # bound on the lateral / vertical correction
     px4_yaw_p: Pos = 2.8  # PX4 MC_YAW_P: turns the yaw offset psi_d - psi into a yaw rate (rate limit)
     derivative_reset_dt_s: Pos = 0.25  # a gap longer than this restarts the error derivatives
+    # Beyond the paper: where the target should sit.  The image setpoint is the ray at elevation
+    # target_elevation_deg from the horizontal (negative = below the drone), with the camera's pitch
+    # theta + mount: s_y = c_y + f_y tan(theta + mount - elevation).  0 = the paper (target on the horizon).
+    target_elevation_deg: Annotated[float, Field(ge=-60.0, le=30.0)] = 0.0
+    image_rate_max_pxps: Pos = 1.0e9  # bound on the box-centre rate in the error derivatives (a box jump is no motion)
+    correction_jerk_max_mps3: Pos = 1.0e9  # slew limit on the lateral / vertical corrections (thrust slew)
     standoff: StandoffConfig = StandoffConfig()
 
     @model_validator(mode="after")
