@@ -181,6 +181,7 @@ class PinholeCamera:
                  mount_pitch_deg: float = 0.0):
         self.fx_px, self.fy_px, self.cx_px, self.cy_px = float(fx_px), float(fy_px), float(cx_px), float(cy_px)
         self.width_px, self.height_px = int(width_px), int(height_px)
+        self.mount_pitch_deg = float(mount_pitch_deg)  # + = optical axis tilted up from body x
         self.R_cam_to_frd = rot_cam_to_frd(mount_pitch_deg)
 
     @classmethod
