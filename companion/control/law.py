@@ -4,8 +4,13 @@ Symbols follow the paper.  The law itself is written in the paper's frames — b
 **ENU** (z up) — and converted once, at the output, to PX4's attitude FRD->NED through
 :mod:`companion.frames`.  Image: pixel u right, v down.
 
-* setpoint            s_x = c_x,  s_y = c_y + f_y tan(theta_frd)      (px; c = principal point,
-                      = (W/2, H/2) for the shipped profiles; theta_frd is PX4's pitch, + nose-up)
+* setpoint            s_x = c_x,  s_y = c_y + f_y tan(theta_frd + mu - eps)   (px; c = principal point,
+                      = (W/2, H/2) for the shipped profiles; theta_frd is PX4's pitch, + nose-up;
+                      mu the camera mount pitch, + up; eps the wanted elevation of the target's line
+                      of sight, - below the drone.  mu = eps = 0 is the paper's s_y = c_y + f_y tan theta:
+                      the target held on the horizon, i.e. at the drone's height.  With eps = mu < 0
+                      (a camera looking down) it is held eps below the horizon: the drone settles
+                      above the target, d tan|eps| above its centre at the stand-off range d.)
 * errors              e_w = s_x - p_x,  e_h = s_y - p_y               (px; target left / above -> > 0)
                       de/dt = ds/dt - dp/dt: dp/dt by differencing the (predicted) box with the
                       real dt, ds_y/dt from the gyro (:func:`setpoint_rate`)
@@ -67,19 +72,36 @@ class Gains:
 
 
 # --------------------------------------------------------------------------- image errors
-def pitch_compensated_setpoint(camera: PinholeCamera, theta_frd_rad: float) -> tuple[float, float]:
-    """(s_x, s_y) in px.  Pitching nose-down (theta_frd < 0) moves the setpoint up, so that a
-    target on the horizon gives no vertical error: s_y = c_y + f_y tan(theta_frd)."""
-    return camera.cx_px, camera.cy_px + camera.fy_px * math.tan(theta_frd_rad)
+def setpoint_angle(camera: PinholeCamera, theta_frd_rad: float, elevation_rad: float = 0.0) -> float:
+    """theta + mu - eps (rad): the angle of the optical axis above the wanted line of sight."""
+    return theta_frd_rad + math.radians(getattr(camera, "mount_pitch_deg", 0.0)) - elevation_rad
 
 
-def setpoint_rate(camera: PinholeCamera, roll_rad: float, theta_frd_rad: float, gyro_frd_radps) -> float:
-    """ds_y/dt (px/s) from the gyro: f_y sec^2(theta) dtheta/dt, dtheta/dt = q cos(phi) - r sin(phi)
+def pitch_compensated_setpoint(camera: PinholeCamera, theta_frd_rad: float,
+                               elevation_rad: float = 0.0) -> tuple[float, float]:
+    """(s_x, s_y) in px: where a target on the line of sight at elevation ``elevation_rad`` (from the
+    horizontal, - = below) appears, s_y = c_y + f_y tan(theta_frd + mu - eps), mu the camera's
+    mount pitch.  Pitching nose-down (theta_frd < 0) moves the setpoint up, so that such a target
+    gives no vertical error (mu = eps = 0: the paper's target on the horizon)."""
+    return camera.cx_px, camera.cy_px + camera.fy_px * math.tan(setpoint_angle(camera, theta_frd_rad, elevation_rad))
+
+
+def setpoint_rate(camera: PinholeCamera, roll_rad: float, theta_frd_rad: float, gyro_frd_radps,
+                  elevation_rad: float = 0.0) -> float:
+    """ds_y/dt (px/s) from the gyro: f_y sec^2(theta + mu - eps) dtheta/dt, dtheta/dt = q cos(phi) - r sin(phi)
     (ZYX Euler rates).  Differentiating s_y through the attitude estimate instead would turn its
     noise (PX4 attitude jitter x f_y / dt) into thrust jitter through k_dtau."""
     theta_dot = gyro_frd_radps[1] * math.cos(roll_rad) - gyro_frd_radps[2] * math.sin(roll_rad)
-    c = math.cos(theta_frd_rad)
+    c = math.cos(setpoint_angle(camera, theta_frd_rad, elevation_rad))
     return camera.fy_px * theta_dot / (c * c)
+
+
+def slew(prev: float | None, x: float, rate_max: float, dt_s: float) -> float:
+    """x moved from ``prev`` by at most rate_max * dt (prev None: x)."""
+    if prev is None or dt_s <= 0.0 or not math.isfinite(rate_max):
+        return x
+    step = rate_max * dt_s
+    return float(min(max(x, prev - step), prev + step))
 
 
 def image_errors(s_xy: tuple[float, float], p_xy: np.ndarray) -> tuple[float, float]:

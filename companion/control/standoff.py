@@ -21,6 +21,19 @@ bounded in relative terms by the time-to-contact limit alone.  rho is floored at
 1 / (1 + range_error_max) so a tiny far box does not ask for an unbounded push.  ln h and eta come
 from a small constant-velocity Kalman filter on ln h fed with the chosen detection's height, so the rate is
 not a raw difference of noisy boxes.  Units: m/s^2 out, forward along body x (FLU).
+
+Robustness to a loose, jumpy detector (beyond the first version; each off at its default):
+
+* the measured height's noise is ``size_noise_px`` plus a relative part ``size_noise_rel`` (a
+  detector's box is off by a fraction of its size, not by a few pixels);
+* a height more than ``size_gate_sigma`` innovation sigmas off the filter's prediction is a box
+  jump, not motion: it is not fed to the filter (a too-small box would read as "far and receding"
+  and ask for full push); ``size_gate_max_rejects`` in a row are taken as a real change: the
+  filter restarts on the new size with an unknown (zero-mean) rate;
+* a speed bound that does not trust the box at all: v_m, the integral of the forward acceleration
+  the controller itself commanded (``observe_accel``), leaking at ``speed_model_leak_per_s`` (a
+  conservative drag: lower leak = higher v_m = earlier cap), and the push is capped at
+  leak v_max + (v_max - v_m) / 1 s, so the commanded speed never runs past v_max whatever the box says.
 """
 
 from __future__ import annotations
@@ -60,9 +73,19 @@ class LogSizeFilter:
         self.P = F @ self.P @ F.T + Q
         self.t_s = t_s
 
-    def update(self, t_s: float, h_px: float, sigma_px: float) -> None:
+    def innovation(self, t_s: float, h_px: float, sigma_px: float, sigma_rel: float = 0.0) -> float:
+        """|ln h - predicted ln h| / its sigma at t_s (0 before the first update); no state change."""
+        if self.t_s is None:
+            return 0.0
+        dt = max(0.0, t_s - self.t_s)
+        x0 = self.x[0] + dt * self.x[1]
+        p00 = self.P[0, 0] + 2 * dt * self.P[0, 1] + dt * dt * self.P[1, 1] + self.q * dt**3 / 3
+        r = (sigma_px / max(h_px, 1.0)) ** 2 + sigma_rel**2
+        return abs(math.log(max(h_px, 1.0)) - x0) / math.sqrt(p00 + r)
+
+    def update(self, t_s: float, h_px: float, sigma_px: float, sigma_rel: float = 0.0) -> None:
         z = math.log(max(h_px, 1.0))
-        r = (sigma_px / max(h_px, 1.0)) ** 2
+        r = (sigma_px / max(h_px, 1.0)) ** 2 + sigma_rel**2
         if self.t_s is None:
             self.x = np.array([z, 0.0])
             self.P = np.diag([r, 0.25])  # growth rate unknown: +-0.5 /s
@@ -84,6 +107,9 @@ class StandoffRegulator:
         self.h_star_px = cfg.target_height_frac * float(image_height_px)
         self.fy_px = float(fy_px)
         self.filter = LogSizeFilter(cfg.rate_process_noise)
+        # the speed model survives resets (a re-acquisition does not stop the vehicle)
+        self.v_model = 0.0  # integral of the commanded forward acceleration (m/s), see observe_accel
+        self._t_acc: float | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -91,14 +117,40 @@ class StandoffRegulator:
         self._last_key = None
         self._a: float | None = None
         self._t: float | None = None
+        self._rejects = 0
+
+    def observe_accel(self, t_s: float, a_fwd_mps2: float) -> None:
+        """The forward (heading-frame) acceleration the controller commanded at t_s, after its limits:
+        integrated, with the configured leak, into v_model."""
+        leak = self.cfg.speed_model_leak_per_s
+        if self._t_acc is not None and leak > 0.0 and math.isfinite(a_fwd_mps2):
+            dt = max(t_s - self._t_acc, 0.0)
+            if dt <= 0.1:
+                self.v_model += dt * (a_fwd_mps2 - leak * self.v_model)
+            else:  # a gap (no command of ours was flying): drag alone
+                self.v_model *= math.exp(-leak * dt)
+        self._t_acc = t_s
 
     def step(self, t_s: float, h_px: float, key) -> tuple[float, dict]:
         """``h_px``: the newest measured box height; ``key`` changes when it is a new measurement
         (the frame sequence number): otherwise the filter only predicts."""
         c = self.cfg
+        gated = False
         if key != self._last_key or not self.filter.ready:
-            self.filter.update(t_s, h_px, c.size_noise_px)
             self._last_key = key
+            if (c.size_gate_sigma > 0.0 and self.filter.ready
+                    and self.filter.innovation(t_s, h_px, c.size_noise_px, c.size_noise_rel) > c.size_gate_sigma):
+                self._rejects += 1
+                gated = True
+                if self._rejects >= c.size_gate_max_rejects:  # a real change of size: restart on it
+                    self.filter.reset()
+                    self._rejects, gated = 0, False
+            else:
+                self._rejects = 0
+            if gated:
+                self.filter.predict(t_s)
+            else:
+                self.filter.update(t_s, h_px, c.size_noise_px, c.size_noise_rel)
         else:
             self.filter.predict(t_s)
         h = math.exp(float(self.filter.x[0]))
@@ -118,6 +170,10 @@ class StandoffRegulator:
         # away a small box's noisy growth rate would be amplified into pitch jitter
         a = c.gain_rate_mps * (eta_ref - eta) / max(rho, RHO_GAIN_MIN)
         a = min(max(a, -c.accel_max_mps2), c.accel_max_mps2)
+        a_speed = math.inf
+        if c.speed_model_leak_per_s > 0.0:  # the box-free speed bound (module doc)
+            a_speed = c.speed_model_leak_per_s * c.speed_max_mps + (c.speed_max_mps - self.v_model) / 1.0
+            a = min(a, a_speed)
         if c.accel_filter_s > 0.0:
             if self._a is None or self._t is None:
                 # the push starts from zero and ramps in over accel_filter_s: no pitch jolt on the
@@ -128,5 +184,6 @@ class StandoffRegulator:
         self._a, self._t = a, t_s
         info = {"standoff_rho": rho, "standoff_e": e, "eta_1ps": eta,
                 "ttc_s": (1.0 / eta) if eta > 1e-6 else math.inf, "closing_speed_mps": v_hat, "eta_ref_1ps": eta_ref,
-                "a_bar_mps2": a}
+                "a_bar_mps2": a, "v_model_mps": self.v_model, "a_speed_max_mps2": a_speed,
+                "size_gated": gated}
         return a, info

@@ -18,6 +18,15 @@ an :class:`AttitudeThrust` for PX4 (q FRD->NED, thrust 0..1).  What it promises:
   of the current gyro (at most derivative_reset_dt_s).
 * The error derivatives restart (value 0) on the first step, on any track-state change (so a
   re-acquisition never spikes) and after a gap longer than derivative_reset_dt_s.
+* Robust to a loose, jumpy, low-rate detector: between measurements the box-centre rate is the
+  tracker's prediction; the jump a new measurement makes enters at the rate it implies over the
+  time since the previous measurement (a 5 Hz box that moved 20 px is 100 px/s, not 2000 px/s), and
+  the rate is bounded by image_rate_max_pxps; the lateral / vertical corrections are slew-limited
+  (correction_jerk_max_mps3: a bounded thrust slew, no bang-bang between the thrust limits); in
+  stand-off mode the speed the controller itself commanded bounds the push (standoff.py).
+* Flying height (target_elevation_deg, eps, with the camera mount pitch mu): the setpoint is
+  s_y = c_y + f_y tan(theta + mu - eps) (law.py): with eps = mu < 0 the drone holds the target
+  |eps| below its horizon, i.e. it settles above the target.
 
 ``info`` carries the diagnostics for plots: e_w_px, e_h_px, s_y_px, de_w_pxps, de_h_pxps,
 a_bar_mps2, a_theta_mps2, a_y_mps2, a_z_mps2, tau_d_N, psi_d_rad (ENU), yaw_offset_rad, tilt_d_deg...
@@ -30,6 +39,7 @@ import math
 import numpy as np
 
 from companion.control import law
+from companion.control.law import _clip
 from companion.control.standoff import StandoffRegulator
 from companion.frames import (
     GRAVITY_MPS2,
@@ -71,11 +81,14 @@ class VisualController:
         self._state_last: TrackState | None = None
         self._last_tracked = (0.0, 0.0, 0.0, 0.0)  # a_bar, a_y, a_z, yaw offset at the last TRACKING step
         self._coast_start: float | None = None
+        self._a_corr: tuple[float, float] | None = None  # last lateral / vertical correction (slew)
         self.standoff.reset()
 
     def _reset_derivatives(self) -> None:
         self._e_prev: tuple[float, float] | None = None  # previous box centre (px) and its rate
         self._de = (0.0, 0.0)
+        self._seq_prev: int | None = None  # frame_seq at the previous step, and when it last changed
+        self._t_meas: float | None = None
 
     # ------------------------------------------------------------------ helpers
     def _level(self, t_s: float, source: str, reason: str, q: np.ndarray | None = None) -> AttitudeThrust:
@@ -86,7 +99,10 @@ class VisualController:
         self.a_theta = 0.0
         self._reset_derivatives()
         self._coast_start = None
+        self._a_corr = (0.0, 0.0)  # level: no correction; the next one slews in from zero
         self.standoff.reset()
+        if math.isfinite(t_s):
+            self.standoff.observe_accel(t_s, 0.0)  # level: no forward acceleration commanded
         return AttitudeThrust(t_s=float(t_s) if math.isfinite(t_s) else 0.0,
                               q_frd_to_ned=quat_from_euler_zyx(0.0, 0.0, yaw),
                               thrust_01=float(self.cfg.hover_thrust_01), source=source,
@@ -135,7 +151,8 @@ class VisualController:
         # ---- image errors (the paper's setpoint, pitch-compensated)
         R_enu = rot_frd_ned_to_flu_enu(quat_to_rot(q))
         psi = yaw_of_rot(R_enu)
-        s = law.pitch_compensated_setpoint(self.camera, theta_frd)
+        eps = math.radians(cfg.target_elevation_deg)
+        s = law.pitch_compensated_setpoint(self.camera, theta_frd, eps)
         p = estimate.centre_px
         # A reused estimate (the app skips predict while the tracker is busy) shows the box where
         # it was at estimate.t_s: carry it to now with the camera's rotation flow (the gyro), as the
@@ -146,13 +163,23 @@ class VisualController:
             p = np.array([p[0] + float(du) * age, p[1] + float(dv) * age])
         e_w, e_h = law.image_errors(s, p)
         # de/dt = ds/dt - dp/dt: the box by differencing (real dt, low-passed), s_y from the gyro
+        seq = int(estimate.frame_seq)
+        new_meas = self._seq_prev is not None and seq != self._seq_prev
         if self._e_prev is None:
             dp_x, dp_y = 0.0, 0.0
         else:
-            dp_x = law.filtered_derivative(self._e_prev[0], float(p[0]), self._de[0], dt, cfg.derivative_filter_s)
-            dp_y = law.filtered_derivative(self._e_prev[1], float(p[1]), self._de[1], dt, cfg.derivative_filter_s)
+            # a new measurement's jump is spread over the time since the previous one (see doc)
+            dt_d = max(dt, t_s - self._t_meas) if (new_meas and self._t_meas is not None) else dt
+            rmax = cfg.image_rate_max_pxps
+            raw_x = _clip((float(p[0]) - self._e_prev[0]) / dt_d, -rmax, rmax) if dt_d > 0 else self._de[0]
+            raw_y = _clip((float(p[1]) - self._e_prev[1]) / dt_d, -rmax, rmax) if dt_d > 0 else self._de[1]
+            dp_x = law.filtered_derivative(0.0, raw_x * dt, self._de[0], dt, cfg.derivative_filter_s)
+            dp_y = law.filtered_derivative(0.0, raw_y * dt, self._de[1], dt, cfg.derivative_filter_s)
+        if self._seq_prev is None or new_meas:
+            self._t_meas = t_s
+        self._seq_prev = seq
         self._e_prev, self._de = (float(p[0]), float(p[1])), (dp_x, dp_y)
-        ds_y = 0.0 if restart else law.setpoint_rate(self.camera, roll, theta_frd, gyro)
+        ds_y = 0.0 if restart else law.setpoint_rate(self.camera, roll, theta_frd, gyro, eps)
         de_w, de_h = -dp_x, ds_y - dp_y
 
         # ---- forward push a_bar
@@ -174,7 +201,8 @@ class VisualController:
                 info.update(sinfo)
                 # a fixed camera pitches with the push: bound it so the box stays in the view
                 half_box = math.atan2(0.5 * float(box[3]), self.camera.fy_px)
-                th = 0.5 * self.camera.vertical_fov_rad() - half_box - math.radians(cfg.standoff.view_margin_deg)
+                th = (0.5 * self.camera.vertical_fov_rad() - half_box - math.radians(cfg.standoff.view_margin_deg)
+                      + math.radians(self.camera.mount_pitch_deg) - eps)  # the target sits mu - eps above the axis
                 a_view = GRAVITY_MPS2 * math.tan(max(th, math.radians(3.0)))
                 a_bar = min(a_bar, a_view)
                 info["a_view_max_mps2"] = a_view
@@ -185,6 +213,9 @@ class VisualController:
 
         # ---- force, thrust, yaw, attitude
         a = law.body_acceleration(self.a_theta, e_w, de_w, e_h, de_h, self.gains, cfg.lateral_accel_max_mps2)
+        if self._a_corr is not None and dt is not None and 0.0 < dt <= cfg.derivative_reset_dt_s:
+            a[1] = law.slew(self._a_corr[0], float(a[1]), cfg.correction_jerk_max_mps3, dt)
+            a[2] = law.slew(self._a_corr[1], float(a[2]), cfg.correction_jerk_max_mps3, dt)
         yaw_max = math.radians(cfg.yaw_rate_max_degps) / cfg.px4_yaw_p
         psi_d = law.desired_yaw(psi, e_w, de_w, self.gains, dt_yaw, yaw_max)
         yaw_off = math.remainder(psi_d - psi, 2 * math.pi)
@@ -199,11 +230,14 @@ class VisualController:
             psi_d = psi + yaw_off
         else:
             self._last_tracked = (a_bar, float(a[1]), float(a[2]), yaw_off)
+        self._a_corr = (float(a[1]), float(a[2]))
         if self.mode == "standoff":
             f_d = law.desired_force_level(cfg.mass_kg, psi, a)
         else:
             f_d = law.desired_force(cfg.mass_kg, R_enu, a)
         f_lim = law.limit_force_tilt(f_d, math.radians(cfg.tilt_max_deg), mass_kg=cfg.mass_kg)
+        # the forward (heading) acceleration actually commanded, for the box-free speed bound
+        self.standoff.observe_accel(t_s, (math.cos(psi) * f_lim[0] + math.sin(psi) * f_lim[1]) / cfg.mass_kg)
         tau_d = law.thrust_along_body_z(f_lim, R_enu)
         thrust = law.normalized_thrust(tau_d, cfg.mass_kg, cfg.hover_thrust_01, cfg.thrust_min_01, cfg.thrust_max_01)
         R_d = law.desired_rotation(f_lim, psi_d)
