@@ -84,14 +84,14 @@ class PerceptionConfig(_Section):
     model_size: Literal["s", "x"] = "s"
     input_width_px: Annotated[int, Field(gt=0, le=4096)] = 960  # network / proposal input
     input_height_px: Annotated[int, Field(gt=0, le=4096)] = 544
-    feature_input_width_px: Annotated[int, Field(gt=0, le=4096)] = 480  # embedded backbone input
-    feature_input_height_px: Annotated[int, Field(gt=0, le=4096)] = 272
+    feature_input_width_px: Annotated[int, Field(gt=0, le=4096)] = 320  # embedded backbone input (= shipped profiles)
+    feature_input_height_px: Annotated[int, Field(gt=0, le=4096)] = 192
     score_threshold: Unit = 0.25
     nms_iou_threshold: Unit = 0.7
     max_detections: Annotated[int, Field(gt=0, le=100000)] = 300
     masked_refeed: bool = True  # the paper's target-masked second image in the same batch
     device: str = "cpu"  # "cpu", "cuda", "cuda:0"
-    threads: Annotated[int, Field(ge=0, le=256)] = 0  # torch threads, 0 = leave torch's default
+    threads: Annotated[int, Field(ge=0, le=256)] = 1  # torch threads (= shipped profiles), 0 = leave torch's default
     oracle_noise_px: NonNeg = 2.0  # oracle backend: std of the noise added to the true box
 
 
@@ -129,6 +129,15 @@ class TrackerConfig(_Section):
     template_learn_rate: Unit = 0.1  # ncc: template <- (1 - r) template + r patch
     template_search_factor: Pos = 3.0  # ncc: search window side, in box sizes
     template_reinit_iou: Unit = 0.6  # csrt: re-initialise on the fused box below this IOU with its own
+    # Template-led association: while TRACKING with a confident template, only proposals that agree
+    # with it (IOU >= template_fuse_min_iou) may be chosen (they correct its scale); a disagreeing
+    # proposal may take over only after the template has found no agreeing proposal for
+    # template_lead_patience_s, and then only at reacquire_score_min (appearance-gated re-detection).
+    template_lead: bool = False
+    template_lead_patience_s: NonNeg = 0.5
+    # lambda_ekf when the tracker has had no gyro (None = lambda_ekf): on video without rate input
+    # the constant-velocity prediction alone is a weak cue (companion eval --ablation shows it).
+    lambda_ekf_no_gyro: NonNeg | None = None
     ekf: EkfConfig = EkfConfig()
 
 
