@@ -86,6 +86,11 @@ class PerceptionConfig(_Section):
     input_height_px: Annotated[int, Field(gt=0, le=4096)] = 544
     feature_input_width_px: Annotated[int, Field(gt=0, le=4096)] = 320  # embedded backbone input (= shipped profiles)
     feature_input_height_px: Annotated[int, Field(gt=0, le=4096)] = 192
+    proposal_long_side_px: Annotated[int, Field(ge=32, le=4096)] = 480  # embedded: proposal search scale
+    masked_crop: bool = True  # embedded: re-feed the masked copy as a crop of box + margin (same call)
+    masked_crop_margin_px: Annotated[int, Field(ge=0, le=4096)] = 64  # ... margin in backbone-input px
+    # embedded, mask box given: full-frame proposals every N-th frame, only the gate's region between
+    full_search_every: Annotated[int, Field(ge=1, le=1000)] = 5
     score_threshold: Unit = 0.25
     nms_iou_threshold: Unit = 0.7
     max_detections: Annotated[int, Field(gt=0, le=100000)] = 300
