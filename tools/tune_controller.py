@@ -21,6 +21,12 @@ Loop (all in PX4 frames: world NED, body FRD):
 ``--world sim`` takes the target's geometry and path, the start pose and the collision test
 (walls included) from ``companion.sim.scenarios`` instead of the harness's own simple scenes.
 
+``--detector loose`` mimics the embedded detector instead of the true box: the box's centre and
+size off by a fraction of its size (``--loose-rel``, default 0.12: IoU ~0.6), a jump with probability
+``--jump-prob`` per frame (a part of the target: 0.4-0.7 of its size, or a box with context: 1.3-1.8x,
+shifted), a miss with ``--miss-prob``; combine with ``--camera-hz 5`` and ``--latency 0.15``.
+The camera that renders uses ``sim.camera_mount_pitch_deg``, the controller ``camera.mount_pitch_deg``.
+
 Metrics: in_view_frac (camera frames with the target's centre inside the image), tracked_frac,
 min / final / mean-last-5-s distance (drone to the target's axis, horizontal, minus its half width),
 max speed, max tilt, collision (clearance < 0.3 m below the target's top), crashed (altitude < 5 cm).
@@ -142,7 +148,8 @@ def target_corners(sc: Scenario, t: float) -> np.ndarray:
 def run(scenario: str = "park-run", profile=None, mode: str | None = None, tracker: str = "real",
         duration_s: float | None = None, noise_px: float = 2.0, seed: int = 0, drag_per_s: float = 0.35,
         overrides: dict | None = None, log_every: int = 0, camera_hz: float | None = None,
-        latency_s: float | None = None, world: str = "own") -> dict:
+        latency_s: float | None = None, world: str = "own", detector: str = "true", loose_rel: float = 0.12,
+        jump_prob: float = 0.08, miss_prob: float = 0.05) -> dict:
     sc = SCENARIOS[scenario]
     sim_world = None
     if world == "sim":  # the simulator's own scenario geometry (companion.sim.scenarios), no rendering
@@ -155,6 +162,7 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
     if mode:
         cc = cc.model_copy(update={"mode": mode})
     cam = PinholeCamera.from_config(prof.camera)
+    cam_true = PinholeCamera.from_config(prof.camera, prof.sim.camera_mount_pitch_deg)  # the one that renders
     W, H = cam.width_px, cam.height_px
     ctrl = VisualController(cc, cam)
     rng = np.random.default_rng(seed)
@@ -170,7 +178,7 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
     latency = dt_cam if latency_s is None else latency_s
 
     def true_box(t):
-        uv = cam.project_ned(corners(t), quad.p, quat_to_rot(quad.q))
+        uv = cam_true.project_ned(corners(t), quad.p, quat_to_rot(quad.q))
         if not np.all(np.isfinite(uv)):
             return None, False
         x0, y0 = uv.min(0)
@@ -203,6 +211,8 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
             b, inside = true_box(t)
             n_frames += 1
             n_in += int(inside)
+            if b is not None and detector == "loose":
+                b = _loose_box(b, rng, loose_rel, jump_prob, miss_prob)
             if b is not None:
                 b = b + rng.normal(0, noise_px, 4)
                 b[2:] = np.maximum(b[2:], 2.0)
@@ -262,6 +272,22 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
     }
 
 
+def _loose_box(b, rng, rel, jump_prob, miss_prob):
+    """The embedded detector's box for the true box b (see the module doc); None = a miss."""
+    if rng.random() < miss_prob:
+        return None
+    x, y, w, h = b
+    cx, cy = x + w / 2, y + h / 2
+    sw, sh = np.exp(rng.normal(0, rel, 2))
+    cx, cy = cx + rng.normal(0, rel) * w, cy + rng.normal(0, rel) * h
+    if rng.random() < jump_prob:
+        k = rng.uniform(0.4, 0.7) if rng.random() < 0.5 else rng.uniform(1.3, 1.8)
+        sw, sh = sw * k, sh * k
+        cx, cy = cx + rng.uniform(-0.3, 0.3) * w, cy + rng.uniform(-0.3, 0.3) * h
+    w, h = w * sw, h * sh
+    return np.array([cx - w / 2, cy - h / 2, w, h])
+
+
 def _deliver(trk, held, pending, W, H):
     t_cap, b, seq = pending
     if trk is not None:
@@ -285,6 +311,10 @@ def main(argv=None) -> int:
     ap.add_argument("--world", choices=["own", "sim"], default="own",
                     help="sim: the target, its path and the walls of companion.sim.scenarios (same seed)")
     ap.add_argument("--drag", type=float, default=0.35, help="linear drag, 1/s")
+    ap.add_argument("--detector", choices=["true", "loose"], default="true")
+    ap.add_argument("--loose-rel", type=float, default=0.12)
+    ap.add_argument("--jump-prob", type=float, default=0.08)
+    ap.add_argument("--miss-prob", type=float, default=0.05)
     ap.add_argument("--set", action="append", default=[], metavar="dotted.key=value")
     ap.add_argument("--log-every", type=int, default=0, help="print the state every N controller steps")
     a = ap.parse_args(argv)
@@ -292,7 +322,8 @@ def main(argv=None) -> int:
     for kv in a.set:
         k, v = kv.split("=", 1)
         over[k] = json.loads(v) if v[:1] in "-0123456789[{tf\"" else v
-    r = run(a.scenario, a.profile, a.mode, a.tracker, a.duration, a.noise_px, a.seed, a.drag, over, a.log_every, a.camera_hz, a.latency, a.world)
+    r = run(a.scenario, a.profile, a.mode, a.tracker, a.duration, a.noise_px, a.seed, a.drag, over, a.log_every, a.camera_hz, a.latency, a.world,
+          a.detector, a.loose_rel, a.jump_prob, a.miss_prob)
     for row in r.pop("log"):
         print(json.dumps(row))
     print(json.dumps(r, indent=1))
