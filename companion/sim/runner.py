@@ -168,6 +168,8 @@ def sim_profile(profile, *, mav_port: int, frame_port: int, perception: str, wid
         "camera.width_px": W, "camera.height_px": H, "camera.fx_px": c.fx_px * sx, "camera.fy_px": c.fy_px * sy,
         "camera.cx_px": c.cx_px * sx, "camera.cy_px": c.cy_px * sy,
         "prompt.port": 0, "record.enabled": False,
+        # one camera: the app's model is the simulated one (the peer renders with sim.camera_mount_pitch_deg)
+        "camera.mount_pitch_deg": profile.sim.camera_mount_pitch_deg,
         # the peer's start-up (rotorpy, the world's textures) can take many seconds on a busy host
         "link.autopilot_timeout_s": max(profile.link.autopilot_timeout_s, 60.0),
     }
