@@ -13,7 +13,9 @@ from companion.control.limits import sanitize
 from companion.frames import PinholeCamera, euler_zyx_from_quat, quat_from_euler_zyx, quat_to_rot, tilt_rad, wrap_pi
 from companion.messages import ImuSample, TargetEstimate, TrackState
 
-PROFILE = load_profile("indoor")
+# the paper's camera geometry (optical axis along body x, target on the horizon); the shipped
+# profiles' downward mount and elevation setpoint have their own tests (test_control_robust.py)
+PROFILE = load_profile("indoor").with_overrides({"camera.mount_pitch_deg": 0.0, "controller.target_elevation_deg": 0.0})
 CAM = PinholeCamera.from_config(PROFILE.camera)
 CX, CY = CAM.cx_px, CAM.cy_px
 

@@ -24,9 +24,13 @@ an :class:`AttitudeThrust` for PX4 (q FRD->NED, thrust 0..1).  What it promises:
   the rate is bounded by image_rate_max_pxps; the lateral / vertical corrections are slew-limited
   (correction_jerk_max_mps3: a bounded thrust slew, no bang-bang between the thrust limits); in
   stand-off mode the speed the controller itself commanded bounds the push (standoff.py).
-* Flying height (target_elevation_deg, eps, with the camera mount pitch mu): the setpoint is
-  s_y = c_y + f_y tan(theta + mu - eps) (law.py): with eps = mu < 0 the drone holds the target
-  |eps| below its horizon, i.e. it settles above the target.
+* Flying height (target_elevation_deg = eps*, with the camera mount pitch mu): the setpoint is
+  s_y = c_y + f_y tan(theta + mu - eps) (law.py), the line of sight's elevation eps scaled with the
+  target's apparent size, tan eps = tan eps* min(h / h*, 1.5) (h* the stand-off box height).  As
+  h / h* = d* / d, the height above the target's centre, d tan eps = d* tan eps*, is the same at
+  every range: far away the drone does not climb to see the target |eps*| below it, and it
+  arrives at the stand-off |eps*| above it (with mu = eps*, the target then sits at the image
+  centre).  eps* = 0 is the paper's setpoint (the target on the horizon).
 
 ``info`` carries the diagnostics for plots: e_w_px, e_h_px, s_y_px, de_w_pxps, de_h_pxps,
 a_bar_mps2, a_theta_mps2, a_y_mps2, a_z_mps2, tau_d_N, psi_d_rad (ENU), yaw_offset_rad, tilt_d_deg...
@@ -108,6 +112,16 @@ class VisualController:
                               thrust_01=float(self.cfg.hover_thrust_01), source=source,
                               info={"reason": reason, "mode": self.mode})
 
+    def _elevation(self, box: np.ndarray) -> float:
+        """eps (rad): the wanted elevation of the line of sight to the target (see the module doc)."""
+        eps0 = math.radians(self.cfg.target_elevation_deg)
+        if eps0 == 0.0:
+            return 0.0
+        f = self.standoff.filter
+        h = math.exp(float(f.x[0])) if f.ready else float(box[3])  # gated, smoothed in stand-off mode
+        ratio = min(max(h / self.standoff.h_star_px, 0.0), 1.5)
+        return math.atan(math.tan(eps0) * ratio)
+
     # ------------------------------------------------------------------ the step
     def step(self, estimate: TargetEstimate | None, imu: ImuSample, t_s: float) -> AttitudeThrust:
         try:
@@ -151,7 +165,7 @@ class VisualController:
         # ---- image errors (the paper's setpoint, pitch-compensated)
         R_enu = rot_frd_ned_to_flu_enu(quat_to_rot(q))
         psi = yaw_of_rot(R_enu)
-        eps = math.radians(cfg.target_elevation_deg)
+        eps = self._elevation(box)
         s = law.pitch_compensated_setpoint(self.camera, theta_frd, eps)
         p = estimate.centre_px
         # A reused estimate (the app skips predict while the tracker is busy) shows the box where
