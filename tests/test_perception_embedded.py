@@ -189,3 +189,76 @@ def test_degenerate_frames_give_defined_results(perception):
         assert d.boxes_xywh_px.shape[1] == 4 and d.features.shape == (len(d), 496)
         assert d.target_feature is not None
         assert perception.process(Frame(t_s=0.0, seq=1, image_bgr=img), np.array([np.nan, 0, 1, 1.0])).target_feature is None
+
+
+# --- the tracking path: masked re-feed as a crop, gate-region proposals between full searches -------
+def big_scene():
+    """960x544 frame with a small target far from the borders (its masked crop is not the whole input)."""
+    img = scene(w=960, h=544, box=(450, 250, 40, 60), seed=3)
+    img[50:120, 80:200] = (200, 40, 40)  # unrelated context that the masked copy must not see
+    return img
+
+
+def test_masked_crop_matches_the_whole_masked_frame():
+    from companion.perception.base import DetectorPerception
+    from companion.perception.embedded import EmbeddedDetector
+
+    img, box = big_scene(), np.array([450, 250, 40, 60], np.float32)
+    frame = Frame(t_s=0.0, seq=0, image_bgr=img)
+    whole = DetectorPerception(EmbeddedDetector((320, 192), masked_crop=False))
+    crop = DetectorPerception(EmbeddedDetector((320, 192), masked_crop=True, masked_crop_margin_px=64))
+    det = crop.detector
+    c, (x0, y0) = det.masked_crop_of(det._small(img), box, (960, 544))
+    assert c.shape[0] <= 192 and c.shape[1] < 320 and x0 % 32 == 0 and y0 % 32 == 0
+    assert np.all(c[0, 0] == det.mask_fill_bgr)
+    a, b = whole.process(frame, box), crop.process(frame, box)
+    assert float(a.target_feature @ b.target_feature) > 0.95  # measured 0.976 on a real frame
+    assert abs(np.linalg.norm(b.target_feature) - 1) < 1e-5
+    # the live frame's boxes and features do not depend on how the masked copy is fed
+    assert np.allclose(a.boxes_xywh_px, b.boxes_xywh_px) and np.allclose(a.features, b.features, atol=1e-5)
+    # the masked crop does not see the context
+    other = img.copy()
+    other[50:120, 80:200] = (0, 200, 0)
+    assert float(crop.process(Frame(t_s=0.0, seq=1, image_bgr=other), box).target_feature @ b.target_feature) > 0.9999
+    whole.detector.close()
+    det.close()
+
+
+def test_replicate_padding_off_is_the_plain_network():
+    net = fold_batchnorm(load_efficientnet_lite0())
+    x = torch.randn(1, 3, 64, 96)
+    with torch.inference_mode():
+        for m0, m1 in zip(net.feature_maps(x), net.feature_maps(x, (False, False, False, False))):
+            assert torch.allclose(m0, m1)
+        # a flat input: replicate padding continues it, so every cell of every map is the same
+        flat = torch.full((1, 3, 64, 96), 0.25)
+        for m in net.feature_maps(flat, (True, True, True, True)):
+            assert torch.allclose(m, m[..., :1, :1].expand_as(m), atol=1e-5)
+
+
+def test_full_search_every_and_request():
+    from companion.perception.embedded import EmbeddedDetector
+
+    det = EmbeddedDetector((64, 64), full_search_every=3, parallel=False)
+    assert [det._take_full(True) for _ in range(7)] == [True, False, False, True, False, False, True]
+    assert det._take_full(False) and det._take_full(False)  # no prior: always the whole frame, not counted
+    assert det._take_full(True) is False
+    det.request_full_search()
+    assert det._take_full(True) is True and det._take_full(True) is False
+    assert all(EmbeddedDetector((64, 64), full_search_every=1, parallel=False)._take_full(True) for _ in range(3))
+
+
+def test_gate_region_proposals_keep_the_target():
+    img, box = big_scene(), np.array([450, 250, 40, 60], np.float32)
+    gen = ProposalGenerator(480)
+    prior = box + np.array([3, -2, 0, 0], np.float32)
+    bf, _, pf = gen.propose_prioritised(img, prior, full=True)
+    br, sr, pr = gen.propose_prioritised(img, prior, full=False)
+    assert pr.any() and len(br) == len(sr) == len(pr)
+    context = np.array([[80, 50, 120, 70]], np.float32)  # far from the prior: only the full search sees it
+    assert iou_xywh(context, bf).max() >= 0.8 and (len(br) == 0 or iou_xywh(context, br).max() < 0.1)
+    assert iou_xywh(box[None], br[pr]).max() >= 0.8 and iou_xywh(box[None], bf[pf]).max() >= 0.8
+    assert np.all(gate(br[pr], prior))
+    # region boxes stay near the prior (+-5 prior sizes)
+    c = br[:, :2] + br[:, 2:] / 2
+    assert np.all(np.abs(c[:, 0] - 470) <= 5 * 40 + 1) and np.all(np.abs(c[:, 1] - 280) <= 5 * 60 + 1)

@@ -1,7 +1,12 @@
 #!/usr/bin/env python
 """How much the embedded backend's appearance features help pick the target, per backbone input size.
 
-    python tools/appearance_embedded.py [--sizes 480x272 384x224 320x192] [--every 3] [--json FILE]
+    python tools/appearance_embedded.py [--sizes 480x272 384x224 320x192 320x192:crop64] [--every 3]
+                                        [--full-every N] [--json FILE]
+
+A size ``WxH:cropM`` takes the masked features from the tracking path's crop (box + M network px,
+``EmbeddedDetector.detect_masked``) instead of the whole masked frame; ``--full-every N`` searches
+the whole frame for proposals only every N-th frame (the gate's region between).
 
 On each annotated sequence (shared/data/sot): the memory is the tracker's F_mem (alpha 0.9) of the
 features re-extracted from the target-masked copy at the annotated box (the paper's re-feed); on
@@ -28,12 +33,13 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default=str(here.parent / "shared" / "data" / "sot"))
     ap.add_argument("--sizes", nargs="+", default=["480x272", "384x224", "320x192"])
     ap.add_argument("--every", type=int, default=3)
+    ap.add_argument("--full-every", type=int, default=1, help="full-frame proposal search every N-th frame")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     import cv2
     import torch
 
-    from companion.perception.base import box_centres, features_at, masked_copy
+    from companion.perception.base import RawDetections, box_centres, clip_box, features_at, masked_copy
     from companion.perception.embedded import EmbeddedDetector
     from companion.perception.proposals import iou_xywh
     from companion.perception.recall import read_groundtruth
@@ -42,8 +48,10 @@ def main(argv=None) -> int:
     seqs = sorted(p for p in data.iterdir() if (p / "groundtruth_rect.txt").is_file())
     out = {"sizes": {}}
     for size in args.sizes:
-        w, h = (int(v) for v in size.split("x"))
-        det = EmbeddedDetector(feature_input_wh=(w, h), parallel=False)
+        dims, _, crop = size.partition(":crop")
+        w, h = (int(v) for v in dims.split("x"))
+        det = EmbeddedDetector(feature_input_wh=(w, h), parallel=False, masked_crop=bool(crop),
+                               masked_crop_margin_px=int(crop or 0), full_search_every=args.full_every)
         tot = {"frames": 0, "top1": 0, "recall": 0, "chance": 0.0}
         per = {}
         for seq in seqs:
@@ -59,8 +67,13 @@ def main(argv=None) -> int:
                 img = cv2.resize(img, (960, int(round(img.shape[0] * s))), interpolation=cv2.INTER_AREA)
                 box = gt[i] * s
                 prev = gt[i - args.every] * s if i >= args.every and np.all(np.isfinite(gt[i - args.every])) else None
-                images = [img, masked_copy(img, box, det.mask_fill_bgr)]
-                raws = det.detect(images, prior_box_xywh_px=prev, need_boxes=[prev is not None, False])
+                if crop:
+                    bc = clip_box(box, (img.shape[1], img.shape[0]))
+                    r0 = det.detect_masked(img, bc, prior_box_xywh_px=prev)
+                    raws = [r0, RawDetections(r0.boxes_xywh_px, r0.scores, r0.target_maps)]
+                else:
+                    images = [img, masked_copy(img, box, det.mask_fill_bgr)]
+                    raws = det.detect(images, prior_box_xywh_px=prev, need_boxes=[prev is not None, False])
                 if prev is not None and mem is not None:
                     r = raws[0]
                     b = r.boxes_xywh_px[r.priority]

@@ -1,11 +1,14 @@
 #!/usr/bin/env python
 """Class-agnostic recall of the embedded proposals on the annotated sequences under shared/data/sot.
 
-    python tools/recall_embedded.py [--data DIR] [--every K] [--long-side 480] [--max-detections N] [--json FILE]
+    python tools/recall_embedded.py [--data DIR] [--every K] [--long-side 480] [--max-detections N]
+                                    [--gated-region] [--json FILE]
 
 Per sequence: recall@0.5 / @0.7 with full-frame proposals and gated by the previous annotated box
 (plus the native-resolution window search), the mean best IoU and the number of proposals.
 With --max-detections, only the top-N proposals by score are kept (what the Perception returns).
+With --gated-region, the gated search covers only the gate's region at frame scale (the tracking
+path between full-frame searches, ``ProposalGenerator.propose(..., full=False)``).
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, default=1, help="use every K-th frame")
     ap.add_argument("--long-side", type=int, default=480, help="proposal input long side (px)")
     ap.add_argument("--max-detections", type=int, default=0, help="keep the top-N by score (0: all)")
+    ap.add_argument("--gated-region", action="store_true",
+                    help="gated proposals from the gate's region only (the tracking path's cheap frames)")
     ap.add_argument("--sequences", nargs="*", default=None)
     ap.add_argument("--json", default=None, help="also write the rows as JSON here")
     args = ap.parse_args(argv)
@@ -34,7 +39,7 @@ def main(argv=None) -> int:
     gen = ProposalGenerator(long_side_px=args.long_side)
 
     def propose(img, prior):
-        b, s = gen.propose(img, prior)
+        b, s = gen.propose(img, prior, full=not args.gated_region or prior is None)
         if args.max_detections and len(b) > args.max_detections:
             b = b[np.argsort(-s, kind="stable")[: args.max_detections]]
         return b

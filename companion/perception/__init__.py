@@ -60,8 +60,10 @@ def build_perception(profile):
 
         weights = str(resolve_weights_path(profile)) if p.weights_path else None
         det = EmbeddedDetector(feature_input_wh=(p.feature_input_width_px, p.feature_input_height_px),
-                               proposal_long_side_px=getattr(p, "proposal_long_side_px", 480),
-                               device=p.device, weights_path=weights)
+                               proposal_long_side_px=p.proposal_long_side_px,
+                               device=p.device, weights_path=weights, masked_crop=p.masked_crop,
+                               masked_crop_margin_px=p.masked_crop_margin_px,
+                               full_search_every=p.full_search_every)
     elif p.backend == "fastsam":
         path = resolve_weights_path(profile)
         from companion.perception.fastsam import FastSamDetector

@@ -58,6 +58,9 @@ class RawDetections:
     # (N,) bool: boxes that survive the Perception's max_detections cap before any other
     # (the proposals gated around the prior box); None = rank by score only
     priority: np.ndarray | None = None
+    # the maps of this image's target-masked copy, when the detector made them itself in the same
+    # call (``detect_masked``: e.g. a crop of the masked copy; offset_xy places it in the image)
+    target_maps: FeatureMaps | None = None
 
 
 @runtime_checkable
@@ -159,10 +162,14 @@ class DetectorPerception:
         mask = clip_box(mask_box_xywh_px, size) if mask_box_xywh_px is not None else None
         images = [img]
         refeed = mask is not None and self.masked_refeed
-        if refeed:
+        own = refeed and bool(getattr(self.detector, "masked_crop", False)) and hasattr(self.detector, "detect_masked")
+        if refeed and not own:
             images.append(masked_copy(img, mask, self.detector.mask_fill_bgr))
         try:
-            raws = self.detector.detect(images, prior_box_xywh_px=mask, need_boxes=[True, False][: len(images)])
+            if own:  # the detector re-feeds the masked copy itself, in the same call (embedded: a crop)
+                raws = [self.detector.detect_masked(img, mask, prior_box_xywh_px=mask)]
+            else:
+                raws = self.detector.detect(images, prior_box_xywh_px=mask, need_boxes=[True, False][: len(images)])
         except PerceptionError:
             raise
         except Exception as e:  # cv2.error, RuntimeError (torch / onnxruntime), ValueError: one clear error type
@@ -182,7 +189,7 @@ class DetectorPerception:
         feats = features_at(live.maps, box_centres(boxes))
         target_feature = None
         if mask is not None:
-            src = raws[1].maps if refeed else live.maps
+            src = live.target_maps if own else (raws[1].maps if refeed else live.maps)
             target_feature = features_at(src, box_centres(mask[None]))[0]
         return Detections(
             t_s=frame.t_s,

@@ -31,14 +31,23 @@ N_KEYS = 296
 class SameConv(nn.Conv2d):
     """Conv2d with TensorFlow "same" padding (asymmetric for stride 2: extra pixel bottom/right)."""
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, replicate: tuple[bool, bool, bool, bool] | None = None) -> torch.Tensor:
+        """``replicate`` (left, right, top, bottom): sides padded by repeating the border instead of
+        zeros (a crop of a larger image whose surroundings are flat: see :meth:`feature_maps`)."""
         k, s = self.kernel_size[0], self.stride[0]
-        if s == 1:
+        if s == 1 and (k == 1 or not replicate or not any(replicate)):
             return F.conv2d(x, self.weight, self.bias, 1, k // 2, 1, self.groups)
-        ih, iw = x.shape[-2:]
-        ph = max((math.ceil(ih / s) - 1) * s + k - ih, 0)
-        pw = max((math.ceil(iw / s) - 1) * s + k - iw, 0)
-        x = F.pad(x, [pw // 2, pw - pw // 2, ph // 2, ph - ph // 2])
+        if s == 1:
+            pads = [k // 2] * 4
+        else:
+            ih, iw = x.shape[-2:]
+            ph = max((math.ceil(ih / s) - 1) * s + k - ih, 0)
+            pw = max((math.ceil(iw / s) - 1) * s + k - iw, 0)
+            pads = [pw // 2, pw - pw // 2, ph // 2, ph - ph // 2]
+        if replicate and any(replicate):
+            x = F.pad(x, [p if r else 0 for p, r in zip(pads, replicate)], mode="replicate")
+            pads = [0 if r else p for p, r in zip(pads, replicate)]
+        x = F.pad(x, pads)
         return F.conv2d(x, self.weight, self.bias, s, 0, 1, self.groups)
 
 
@@ -60,11 +69,11 @@ class MBConv(nn.Module):
         self._bn2 = _bn(cout)
         self.skip = s == 1 and cin == cout
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, replicate: tuple[bool, bool, bool, bool] | None = None) -> torch.Tensor:
         y = x
         if self.has_expand:
             y = F.relu6(self._bn0(self._expand_conv(y)))
-        y = F.relu6(self._bn1(self._depthwise_conv(y)))
+        y = F.relu6(self._bn1(self._depthwise_conv(y, replicate)))
         y = self._bn2(self._project_conv(y))
         return y + x if self.skip else y
 
@@ -83,12 +92,16 @@ class EfficientNetLite0(nn.Module):
         self._bn1 = _bn(1280)
         self._fc = nn.Linear(1280, num_classes)
 
-    def feature_maps(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """(B, 3, H, W) normalised input -> [stride 4, 8, 16, 32] maps."""
-        x = F.relu6(self._bn0(self._conv_stem(x)))
+    def feature_maps(self, x: torch.Tensor, replicate: tuple[bool, bool, bool, bool] | None = None) -> list[torch.Tensor]:
+        """(B, 3, H, W) normalised input -> [stride 4, 8, 16, 32] maps.
+
+        ``replicate`` (left, right, top, bottom): for a crop out of a larger input whose surroundings
+        are flat (the target-masked copy): those sides are padded by repeating the border at every
+        layer, which continues the flat field instead of the zero padding of a true image border."""
+        x = F.relu6(self._bn0(self._conv_stem(x, replicate)))
         out = []
         for i, b in enumerate(self._blocks):
-            x = b(x)
+            x = b(x, replicate)
             if i in FEATURE_BLOCKS:
                 out.append(x)
             if i == FEATURE_BLOCKS[-1]:

@@ -31,7 +31,8 @@ class EmbeddedDetector:
 
     def __init__(self, feature_input_wh: tuple[int, int] = (480, 272), proposal_long_side_px: int = 480,
                  device: str = "cpu", weights_path: str | None = None, parallel: bool = True,
-                 window_factor: float = 4.0):
+                 window_factor: float = 4.0, masked_crop: bool = True, masked_crop_margin_px: int = 64,
+                 full_search_every: int = 1, masked_crop_replicate: bool = True):
         self.feature_input_wh = (int(feature_input_wh[0]), int(feature_input_wh[1]))
         if min(self.feature_input_wh) < 32:
             raise PerceptionError(f"feature input {self.feature_input_wh} too small (>= 32 px per side)")
@@ -42,6 +43,8 @@ class EmbeddedDetector:
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise PerceptionError(f"device {device!r} asked for but CUDA is not available")
         net = fold_batchnorm(load_efficientnet_lite0(weights_path))
+        with torch.no_grad():  # BGR input: the stem's input channels reversed (exact; no per-frame flip)
+            net._conv_stem.weight.data = net._conv_stem.weight.data.flip(1).contiguous()
         self.channels_last = self.device.type == "cpu"
         if self.channels_last:
             net = net.to(memory_format=torch.channels_last)
@@ -50,7 +53,28 @@ class EmbeddedDetector:
         self.window_factor = float(window_factor)
         self._local = threading.local()  # one ProposalGenerator per thread
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="proposals") if parallel else None
-        self._mean = torch.tensor([0.5, 0.5, 0.5], device=self.device).view(1, 3, 1, 1)
+        self.masked_crop = bool(masked_crop)
+        self.masked_crop_margin_px = int(masked_crop_margin_px)
+        self.masked_crop_replicate = bool(masked_crop_replicate)
+        self.full_search_every = max(int(full_search_every), 1)
+        self._since_full = 10 ** 9  # the first frame with a prior is a full search
+        self._full_requested = False
+        self._full_lock = threading.Lock()
+
+    def request_full_search(self) -> None:
+        """Make the next frame with a prior search the whole frame (re-detection), thread-safe."""
+        with self._full_lock:
+            self._full_requested = True
+
+    def _take_full(self, has_prior: bool) -> bool:
+        """Whether this frame's proposals search the whole frame (and count it)."""
+        with self._full_lock:
+            full = (not has_prior or self._full_requested or self.full_search_every <= 1
+                    or self._since_full + 1 >= self.full_search_every)
+            if has_prior:
+                self._since_full = 0 if full else self._since_full + 1
+                self._full_requested = False
+            return full
 
     def _gen(self) -> ProposalGenerator:
         g = getattr(self._local, "gen", None)
@@ -58,24 +82,77 @@ class EmbeddedDetector:
             g = self._local.gen = ProposalGenerator(self.proposal_long_side_px, self.window_factor)
         return g
 
-    def _propose(self, img: np.ndarray, prior: np.ndarray | None):
-        return self._gen().propose_prioritised(img, prior)
+    def _propose(self, img: np.ndarray, prior: np.ndarray | None, full: bool = True):
+        return self._gen().propose_prioritised(img, prior, full=full)
+
+    def _small(self, im: np.ndarray) -> np.ndarray:
+        w, h = self.feature_input_wh
+        H, W = im.shape[:2]
+        return cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) if (W, H) != (w, h) else im
+
+    def _forward(self, batch: np.ndarray, replicate: tuple[bool, bool, bool, bool] | None = None) -> list[torch.Tensor]:
+        """(B, h, w, 3) uint8 BGR -> the four maps (B, C, h_s, w_s).  The NHWC array viewed as NCHW is
+        already channels_last; the stem takes BGR, so no flip or layout copy is made."""
+        with torch.inference_mode():
+            x = torch.from_numpy(np.ascontiguousarray(batch)).to(self.device).permute(0, 3, 1, 2)
+            x = x.float().mul_(1.0 / 127.5).sub_(1.0)  # (x/255 - 0.5)/0.5
+            if self.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            else:
+                x = x.contiguous()
+            return [m.contiguous() for m in self.net.feature_maps(x, replicate)]
 
     def maps_for(self, images: Sequence[np.ndarray]) -> list[FeatureMaps]:
         """The backbone's feature maps for a batch of same-size BGR images (one forward pass)."""
         w, h = self.feature_input_wh
         H, W = images[0].shape[:2]
-        batch = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) if (W, H) != (w, h) else im
-                          for im in images])
-        with torch.inference_mode():
-            x = torch.from_numpy(batch).to(self.device).permute(0, 3, 1, 2).flip(1)  # BGR -> RGB, NCHW view
-            x = x.float().div_(127.5).sub_(1.0)  # (x/255 - 0.5)/0.5
-            if self.channels_last:
-                x = x.contiguous(memory_format=torch.channels_last)
-            maps = self.net.feature_maps(x)
-            maps = [m.contiguous() for m in maps]
+        maps = self._forward(np.stack([self._small(im) for im in images]))
         scale = (w / W, h / H)
         return [FeatureMaps(maps=[m[i] for m in maps], scale_xy=scale) for i in range(len(images))]
+
+    def masked_crop_of(self, small: np.ndarray, box_xywh_px: np.ndarray, size_wh: tuple[int, int]):
+        """The target-masked network input cropped to the box + margin: (crop uint8, (x0, y0) origin in
+        network pixels).  ``small`` is the frame resized to ``feature_input``; the origin lies on the
+        stride-32 grid, so the crop's cells are the live input's cells."""
+        w, h = self.feature_input_wh
+        W, H = size_wh
+        sx, sy = w / W, h / H
+        x, y, bw, bh = (float(v) for v in box_xywh_px)
+        bx0, by0 = max(int(np.floor(x * sx)), 0), max(int(np.floor(y * sy)), 0)
+        bx1, by1 = min(int(np.ceil((x + bw) * sx)), w), min(int(np.ceil((y + bh) * sy)), h)
+        m, g = self.masked_crop_margin_px, 32
+        cx0, cy0 = max((bx0 - m) // g * g, 0), max((by0 - m) // g * g, 0)
+        cx1, cy1 = min(-(-(bx1 + m) // g) * g, w), min(-(-(by1 + m) // g) * g, h)
+        crop = np.empty((cy1 - cy0, cx1 - cx0, 3), np.uint8)
+        crop[...] = np.asarray(self.mask_fill_bgr, np.uint8)
+        crop[by0 - cy0:by1 - cy0, bx0 - cx0:bx1 - cx0] = small[by0:by1, bx0:bx1]
+        return crop, (cx0, cy0)
+
+    def detect_masked(self, image: np.ndarray, mask_box_xywh_px: np.ndarray,
+                      prior_box_xywh_px: np.ndarray | None = None) -> RawDetections:
+        """The tracking path: one frame's boxes and maps plus ``target_maps``, the maps of its
+        target-masked copy (cropped to the box + margin, see the module docstring), from one call.
+        ``mask_box_xywh_px`` must already be clipped to the image."""
+        H, W = image.shape[:2]
+        w, h = self.feature_input_wh
+        full = self._take_full(prior_box_xywh_px is not None)
+        prop = self._pool.submit(self._propose, image, prior_box_xywh_px, full) if self._pool is not None else None
+        small = self._small(image)
+        crop, (cx0, cy0) = self.masked_crop_of(small, mask_box_xywh_px, (W, H))
+        scale = (w / W, h / H)
+        if crop.shape[:2] == small.shape[:2]:  # the crop is the whole input: literally one batch
+            maps = self._forward(np.stack([small, crop]))
+            live_maps, tmaps = [m[0] for m in maps], [m[1] for m in maps]
+        else:
+            # sides inside the frame continue the flat fill (replicate), the frame's own borders pad with zeros
+            ch, cw = crop.shape[:2]
+            rep = (cx0 > 0, cx0 + cw < w, cy0 > 0, cy0 + ch < h) if self.masked_crop_replicate else None
+            fut = self._pool.submit(self._forward, crop[None], rep) if self._pool is not None else None
+            live_maps = [m[0] for m in self._forward(small[None])]
+            tmaps = [m[0] for m in (fut.result() if fut is not None else self._forward(crop[None], rep))]
+        b, s, p = prop.result() if prop is not None else self._propose(image, prior_box_xywh_px, full)
+        return RawDetections(boxes_xywh_px=b, scores=s, maps=FeatureMaps(maps=live_maps, scale_xy=scale), priority=p,
+                             target_maps=FeatureMaps(maps=tmaps, scale_xy=scale, offset_xy=(-float(cx0), -float(cy0))))
 
     def detect(self, images: Sequence[np.ndarray], prior_box_xywh_px: np.ndarray | None = None,
                need_boxes: Sequence[bool] | None = None) -> list[RawDetections]:
@@ -83,10 +160,11 @@ class EmbeddedDetector:
             return []
         need = list(need_boxes) if need_boxes is not None else [True] * len(images)
         priors = [prior_box_xywh_px if i == 0 else None for i in range(len(images))]
+        fulls = [self._take_full(priors[i] is not None) if need[i] else True for i in range(len(images))]
         futures = {}
         for i, im in enumerate(images):
             if need[i] and self._pool is not None:
-                futures[i] = self._pool.submit(self._propose, im, priors[i])
+                futures[i] = self._pool.submit(self._propose, im, priors[i], fulls[i])
         fms = self.maps_for(images)
         out = []
         for i, im in enumerate(images):
@@ -95,7 +173,7 @@ class EmbeddedDetector:
             elif i in futures:
                 b, s, p = futures[i].result()
             else:
-                b, s, p = self._propose(im, priors[i])
+                b, s, p = self._propose(im, priors[i], fulls[i])
             out.append(RawDetections(boxes_xywh_px=b, scores=s, maps=fms[i], priority=p))
         return out
 

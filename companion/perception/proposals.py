@@ -7,6 +7,10 @@ When a prior box (the previous / mask box) is given, proposals are gated to it (
 3 box sizes, area 1/4..4x) and a native-resolution search of a window around it is added
 (:meth:`ProposalGenerator.propose`); :meth:`ProposalGenerator.propose_prioritised` returns those
 first, followed by the rest of the frame's proposals, so a capped list still allows a global search.
+With ``full=False`` (the tracking path between full-frame searches) the frame-scale search runs only
+on the gate's region (``REGION_FACTOR`` prior sizes around it, same scale as the full frame), which
+gives the same gated boxes for a small target at a fraction of the cost; boxes of that region outside
+the gate follow as non-priority ones.
 
 Boxes are (x, y, w, h) float32 in pixels of the image passed in.  Scores in [0, 1] are an
 objectness cue, measured on the five real sequences as a ranking (share of frames whose top-300
@@ -26,6 +30,9 @@ GATE_AREA_RATIO = 4.0
 WINDOW_FACTOR = 4.0  # the native window is this many prior-box sizes wide and high
 WINDOW_MAX_SIDE_PX = 480  # a larger window is downscaled to this long side (cost bound)
 MIN_SIDE_PX = 2.0
+# the region searched at frame scale when full=False: the gate (centre within 3 sizes) plus room for
+# a box of up to 2x the prior's side centred on the gate's edge -> +-5 sizes around the prior's centre
+REGION_FACTOR = 2 * (GATE_CENTRE_FACTOR + 2.0)
 
 
 class ProposalGenerator:
@@ -98,11 +105,11 @@ class ProposalGenerator:
         ring = np.maximum(ao - ai, 1)
         return np.clip((so - si) / ring, 0.0, 1.0).astype(np.float32)
 
-    def _at_scale(self, bgr: np.ndarray, long_side: int) -> tuple[np.ndarray, np.ndarray]:
+    def _at_scale(self, bgr: np.ndarray, long_side: int, scale: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         h, w = bgr.shape[:2]
         if min(h, w) < 8:  # MSER needs a few pixels; nothing to propose in a sliver
             return np.zeros((0, 4), np.float32), np.zeros((0,), np.float32)
-        s = min(1.0, long_side / max(h, w))
+        s = min(1.0, long_side / max(h, w)) if scale is None else min(1.0, float(scale))
         small = bgr
         if s < 1.0:
             small = cv2.resize(bgr, (max(int(round(w * s)), 8), max(int(round(h * s)), 8)), interpolation=cv2.INTER_AREA)
@@ -120,12 +127,14 @@ class ProposalGenerator:
         return b, scores
 
     # --- public ---------------------------------------------------------------------------
-    def propose(self, bgr: np.ndarray, prior_box_xywh: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(boxes (N, 4) float32, scores (N,) float32) in pixels of ``bgr``."""
-        boxes, scores = self._at_scale(bgr, self.long_side_px)
+    def propose(self, bgr: np.ndarray, prior_box_xywh: np.ndarray | None = None,
+                full: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(boxes (N, 4) float32, scores (N,) float32) in pixels of ``bgr``; with a prior, the gated
+        ones (``full=False``: searched in the gate's region only, see :meth:`propose_prioritised`)."""
         if prior_box_xywh is None:
-            return boxes, scores
+            return self._at_scale(bgr, self.long_side_px)
         prior = np.asarray(prior_box_xywh, np.float32).reshape(4)
+        boxes, scores = self._at_scale(bgr, self.long_side_px) if full else self._region(bgr, prior)
         parts_b, parts_s = [boxes], [scores]
         if self.window_factor > 0:
             wb, ws = self._window(bgr, prior)
@@ -136,13 +145,19 @@ class ProposalGenerator:
         keep = gate(boxes, prior)
         return boxes[keep], scores[keep]
 
-    def propose_prioritised(self, bgr: np.ndarray, prior_box_xywh: np.ndarray | None = None):
+    def propose_prioritised(self, bgr: np.ndarray, prior_box_xywh: np.ndarray | None = None, full: bool = True):
         """(boxes, scores, priority): with a prior, the gated + window proposals first (priority True),
-        then every other full-frame proposal (False); without one, all proposals, priority False."""
-        boxes, scores = self._at_scale(bgr, self.long_side_px)
+        then every other full-frame proposal (False); without one, all proposals, priority False.
+        ``full=False`` (only with a prior): the frame-scale search covers the gate's region only, the
+        non-priority rest is that region's proposals outside the gate."""
         if prior_box_xywh is None:
+            boxes, scores = self._at_scale(bgr, self.long_side_px)
             return boxes, scores, np.zeros(len(boxes), bool)
         prior = np.asarray(prior_box_xywh, np.float32).reshape(4)
+        if full:
+            boxes, scores = self._at_scale(bgr, self.long_side_px)
+        else:
+            boxes, scores = self._region(bgr, prior)
         g = gate(boxes, prior)
         pb, ps = [boxes[g]], [scores[g]]
         if self.window_factor > 0:
@@ -156,6 +171,21 @@ class ProposalGenerator:
         pri = np.zeros(len(out_b), bool)
         pri[: len(pb)] = True
         return out_b, out_s, pri
+
+    def _region(self, bgr: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Frame-scale proposals of the gate's region only (the full frame's scale, not the region's)."""
+        H, W = bgr.shape[:2]
+        s = min(1.0, self.long_side_px / max(H, W))
+        cx, cy = prior[0] + prior[2] / 2, prior[1] + prior[3] / 2
+        hw, hh = REGION_FACTOR * max(prior[2], 1.0) / 2, REGION_FACTOR * max(prior[3], 1.0) / 2
+        x0, y0 = int(max(0, np.floor(cx - hw))), int(max(0, np.floor(cy - hh)))
+        x1, y1 = int(min(W, np.ceil(cx + hw))), int(min(H, np.ceil(cy + hh)))
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return np.zeros((0, 4), np.float32), np.zeros((0,), np.float32)
+        b, sc = self._at_scale(bgr[y0:y1, x0:x1], self.long_side_px, scale=s)
+        b[:, 0] += x0
+        b[:, 1] += y0
+        return b, sc
 
     def _window(self, bgr: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         H, W = bgr.shape[:2]
