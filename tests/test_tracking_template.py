@@ -62,3 +62,35 @@ def test_tracker_carries_missing_detections_with_the_template(carry):
         assert abs(est.measured_box_xywh_px[0] - 115) <= 2
     else:
         assert est.state == TrackState.COASTING
+
+
+def _dets(t, seq, rows):
+    b = np.asarray(rows, np.float32).reshape(-1, 4)
+    return Detections(t, seq, (320, 240), b, np.ones(len(b), np.float32))
+
+
+@pytest.mark.parametrize("lead", [False, True])
+def test_template_lead_rejects_a_disagreeing_distractor(lead):
+    # The target moves right; its own proposal disappears and a distractor proposal appears beside
+    # it, overlapping the last box a little (IOU term > accept_score_min).  Template-led: the
+    # distractor is not chosen, the template carries; without it the tracker jumps.
+    cfg = _cfg(template_lead=lead, template_lead_patience_s=1.0, accept_score_min=0.3, lambda_ekf=0.0)
+    tr = Tracker(cfg, None, refiner=build_template_layer(cfg))
+    tr.select_point(_dets(0.0, 0, [[100, 100, 20, 30]]), 110, 115, image_bgr=_image(100, 100))
+    est = tr.update(_dets(0.1, 1, [[88, 104, 20, 30]]), image_bgr=_image(103, 100))
+    if lead:
+        assert est.state == TrackState.TRACKING and abs(est.measured_box_xywh_px[0] - 103) <= 2
+    else:
+        assert abs(est.measured_box_xywh_px[0] - 88) <= 1
+
+
+def test_lambda_ekf_no_gyro_applies_only_until_a_gyro_sample():
+    cfg = TrackerConfig(lambda_ekf=3.0, lambda_ekf_no_gyro=0.0)
+    tr = Tracker(cfg, None, refiner=None)
+    tr.select_point(_dets(0.0, 0, [[100, 100, 20, 30]]), 110, 115)
+    tr.update(_dets(0.1, 1, [[102, 100, 20, 30]]))
+    assert tr.last_terms["ekf"] >= 0 and tr._gyro_seen is False
+    s0 = tr._score
+    tr.predict(0.15, np.zeros(3))
+    tr.update(_dets(0.2, 2, [[104, 100, 20, 30]]))
+    assert tr._gyro_seen and tr._score > s0  # the EKF term now counts

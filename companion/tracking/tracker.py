@@ -74,6 +74,7 @@ class Tracker:
         self._lock = threading.Lock()  # the filter state: held for sub-ms sections only
         self._pix_lock = threading.Lock()  # the template layer's pixel work; order: _pix_lock -> _lock
         self._gen = 0  # bumped by every reset: an update that straddles a select/release is dropped
+        self._gyro_seen = False  # any finite gyro sample yet (platform property: kept across targets)
         self._reset()
 
     # ------------------------------------------------------------------ helpers
@@ -92,6 +93,7 @@ class Tracker:
         self.last_terms: dict = {}
         self._disp = np.zeros(2)  # cumulative predicted (x, y) motion of the box, px
         self._hist: collections.deque = collections.deque(maxlen=1024)  # (t_s, _disp) after each predict
+        self._disagree_since: float | None = None  # template-led: first frame with no agreeing proposal
 
     def _estimate(self, t_s: float | None = None) -> TargetEstimate:
         t = float(t_s if t_s is not None else (self._t if self._t is not None else 0.0))
@@ -215,6 +217,7 @@ class Tracker:
             if gyro_frd_radps is not None:
                 g = np.asarray(gyro_frd_radps, dtype=float).reshape(-1)
                 self._gyro = g.copy() if g.size == 3 and np.all(np.isfinite(g)) else None
+                self._gyro_seen = self._gyro_seen or self._gyro is not None
             self._advance(float(t_s), self._gyro if gyro_frd_radps is not None else None)
             return self._estimate(t_s)
 
@@ -272,8 +275,11 @@ class Tracker:
         if feats is not None and (np.ndim(feats) != 2 or len(feats) != len(boxes)):
             feats = None
         lam_t = float(getattr(cfg, "lambda_template", 0.0))
+        lam_ekf = cfg.lambda_ekf
+        if not self._gyro_seen and getattr(cfg, "lambda_ekf_no_gyro", None) is not None:
+            lam_ekf = cfg.lambda_ekf_no_gyro
         s, terms = combined_scores(boxes, self._last_box, pred, self.memory.vector, feats,
-                                   cfg.lambda_iou, cfg.lambda_ekf, cfg.lambda_map)
+                                   cfg.lambda_iou, lam_ekf, cfg.lambda_map)
         if tmpl_box is not None and lam_t > 0 and len(boxes):
             tt = lam_t * tmpl_conf * iou_one_to_many(tmpl_box, boxes)
             s = s + tt
@@ -287,6 +293,17 @@ class Tracker:
         gate = centre_gate(boxes, pred, factor) if len(boxes) else np.zeros(0, bool)
         s = np.where(gate, s, -np.inf)
         thr = cfg.accept_score_min if self.state == TrackState.TRACKING else cfg.reacquire_score_min
+        lead = (use_tmpl and getattr(cfg, "template_lead", False) and self.state == TrackState.TRACKING
+                and tmpl_box is not None and tmpl_conf >= cfg.template_min_conf)
+        if lead and len(boxes):
+            # Template-led: a proposal that disagrees with a confident template is a distractor until
+            # the template has found no support for the patience time; then it must re-acquire.
+            agree = iou_one_to_many(tmpl_box, boxes) >= cfg.template_fuse_min_iou
+            ds = self._disagree_since
+            if ds is None or t - ds <= cfg.template_lead_patience_s:
+                s = np.where(agree, s, -np.inf)
+            else:
+                s = np.where(agree | (s >= cfg.reacquire_score_min), s, -np.inf)
         best = int(np.argmax(s)) if len(s) else -1
         chosen = None
         if best >= 0 and np.isfinite(s[best]) and s[best] >= thr:
@@ -294,6 +311,12 @@ class Tracker:
             self._score = float(s[best])
         self.last_terms = {k: (v[best] if best >= 0 and len(v) else 0.0) for k, v in terms.items()}
         from_proposal = chosen is not None
+        if lead:
+            supported = from_proposal and iou_one_to_many(tmpl_box, chosen[None])[0] >= cfg.template_fuse_min_iou
+            if supported or from_proposal:  # agreeing proposal, or a re-acquisition: template follows
+                self._disagree_since = None
+            elif self._disagree_since is None:
+                self._disagree_since = t
         if use_tmpl:
             chosen = self.refiner.fuse(chosen, tmpl_box, tmpl_conf, self.state == TrackState.TRACKING)
             if chosen is not None and not from_proposal:
