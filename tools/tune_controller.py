@@ -199,7 +199,7 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
     held = {"box": box0, "t": 0.0, "seq": 0}
     pending = []  # (t_capture, detection box or None, seq), delivered ``latency`` after capture
     n_frames = n_in = n_tracked = n_ctrl = 0
-    dist, speeds, tilts, log, thrusts = [], [], [], [], []
+    dist, speeds, tilts, log, thrusts, alts, ews = [], [], [], [], [], [], []
     t, next_ctrl, next_cam, seq = 0.0, 0.0, dt_cam, 0
     cmd_q, cmd_th = quad.q.copy(), cc.hover_thrust_01
     collision = crashed = False
@@ -237,6 +237,7 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
             if cmd is not None:
                 cmd_q, cmd_th = np.asarray(cmd.q_frd_to_ned), cmd.thrust_01
             thrusts.append(cmd_th)
+            ews.append(abs(float(raw.info.get("e_w_px", 0.0))))
             if log_every and int(round(t / dt_ctrl)) % log_every == 0:
                 log.append({"t": round(t, 2), "state": est.state.value, "p": quad.p.round(2).tolist(),
                             "v": round(float(np.linalg.norm(quad.v)), 2), "thrust": round(cmd_th, 4),
@@ -260,6 +261,7 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
         if -quad.p[2] < 0.05:
             crashed = True
         min_alt = min(min_alt, float(-quad.p[2]))
+        alts.append(float(-quad.p[2]))
     dist = np.array(dist)
     last = dist[-int(5.0 / dt_phys):]
     return {
@@ -268,6 +270,8 @@ def run(scenario: str = "park-run", profile=None, mode: str | None = None, track
         "min_dist_m": float(dist.min()), "final_dist_m": float(dist[-1]), "last5s_mean_dist_m": float(last.mean()),
         "last5s_std_dist_m": float(last.std()), "max_speed_mps": float(max(speeds)), "max_tilt_deg": float(max(tilts)),
         "final_alt_m": float(-quad.p[2]), "min_alt_m": min_alt,
+        "last5s_alt_std_m": float(np.std(alts[-int(5.0 / dt_phys):])),
+        "last5s_ew_mean_px": float(np.mean(ews[-int(5.0 * cc.rate_hz):])),
         "thrust_std": float(np.std(thrusts)), "thrust_step_rms": float(np.sqrt(np.mean(np.diff(thrusts) ** 2))), "collision": collision, "crashed": crashed, "log": log,
     }
 
