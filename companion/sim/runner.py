@@ -180,7 +180,7 @@ def sim_profile(profile, *, mav_port: int, frame_port: int, perception: str, wid
         cc = profile.controller
         for name in ("kp_phi", "kd_phi", "kp_tau", "kd_tau", "kp_psi", "kd_psi"):
             ov[f"controller.{name}"] = getattr(cc, name) * k
-            if hasattr(cc.standoff, name):
+            if getattr(cc.standoff, name, None) is not None:
                 ov[f"controller.standoff.{name}"] = getattr(cc.standoff, name) * k
         ov["controller.standoff.size_noise_px"] = cc.standoff.size_noise_px * sx
     if perception == "oracle":
