@@ -33,7 +33,8 @@ Robustness to a loose, jumpy detector (beyond the first version; each off at its
 * a speed bound that does not trust the box at all: v_m, the integral of the forward acceleration
   the controller itself commanded (``observe_accel``), leaking at ``speed_model_leak_per_s`` (a
   conservative drag: lower leak = higher v_m = earlier cap), and the push is capped at
-  leak v_max + (v_max - v_m) / 1 s, so the commanded speed never runs past v_max whatever the box says.
+  leak v_max + (v_max - v_m) / 1 s (and, backing off, at -leak v_max - (v_max + v_m) / 1 s), so the
+  commanded speed never runs past +-v_max whatever the box says.
 """
 
 from __future__ import annotations
@@ -173,7 +174,7 @@ class StandoffRegulator:
         a_speed = math.inf
         if c.speed_model_leak_per_s > 0.0:  # the box-free speed bound (module doc)
             a_speed = c.speed_model_leak_per_s * c.speed_max_mps + (c.speed_max_mps - self.v_model) / 1.0
-            a = min(a, a_speed)
+            a = min(max(a, -c.speed_model_leak_per_s * c.speed_max_mps - (c.speed_max_mps + self.v_model)), a_speed)
         if c.accel_filter_s > 0.0:
             if self._a is None or self._t is None:
                 # the push starts from zero and ramps in over accel_filter_s: no pitch jolt on the

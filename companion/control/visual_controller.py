@@ -67,7 +67,9 @@ class VisualController:
         self.mode: str = cfg.mode
         self.paper_gains = law.Gains(cfg.kp_phi, cfg.kd_phi, cfg.kp_tau, cfg.kd_tau, cfg.kp_psi, cfg.kd_psi)
         so = cfg.standoff
-        self.standoff_gains = law.Gains(so.kp_phi, so.kd_phi, so.kp_tau, so.kd_tau, cfg.kp_psi, cfg.kd_psi)
+        self.standoff_gains = law.Gains(so.kp_phi, so.kd_phi, so.kp_tau, so.kd_tau,
+                                        cfg.kp_psi if so.kp_psi is None else so.kp_psi,
+                                        cfg.kd_psi if so.kd_psi is None else so.kd_psi)
         self.standoff = StandoffRegulator(cfg.standoff, camera.height_px, camera.fy_px)
         self._yaw_ned_last = 0.0
         self.reset()
