@@ -86,7 +86,7 @@ def test_sigterm_mid_flight_replays_up_to_the_kill_and_reproduces_the_boxes(tmp_
 
 def test_replay_cli_writes_metrics_csv_and_video(tmp_path):
     rec_dir = tmp_path / "rec"
-    r = subprocess.run([sys.executable, str(DRIVER), str(rec_dir), "--frames", "25", "--image-format", "jpg"],
+    r = subprocess.run([sys.executable, str(DRIVER), str(rec_dir), "--frames", "25", "--image-format", "png"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     out = tmp_path / "out"
@@ -188,7 +188,9 @@ def test_real_app_in_the_simulator_recorded_killed_and_replayed(tmp_path, sig):
     from companion.operator.client import call
     from operator_harness import Flight, free_port, write_profile
 
-    prof = write_profile(tmp_path / "p.toml", free_port(), record={"image_format": "jpg", "fsync_interval_s": 0.2})
+    # Lossless frames: the tracker's pixel template layer (on in the shipped profiles) must see the
+    # same pixels again for the replayed boxes to be the live ones (JPEG moves them by ~0.2 px).
+    prof = write_profile(tmp_path / "p.toml", free_port(), record={"image_format": "bmp", "fsync_interval_s": 0.2})
     rec_dir = tmp_path / "rec"
     with Flight(tmp_path, prof, record_dir=rec_dir) as f:
         st = f.wait(lambda: (s := f.status()) and s["flight_state"] == "WAITING_FOR_TARGET"
@@ -197,7 +199,9 @@ def test_real_app_in_the_simulator_recorded_killed_and_replayed(tmp_path, sig):
         code, j = call(f.url, "/api/prompt", {"x": b[0] + b[2] / 2, "y": b[1] + b[3] / 2})
         assert code == 202, j
         f.wait(lambda: f.status()["flight_state"] in ("OFFBOARD_TRACKING", "COASTING"), 30, "OFFBOARD")
-        time.sleep(2.0)  # mid-flight
+        n0 = f.status()["counters"]["frames"]
+        time.sleep(2.0)  # mid-flight, and at least 25 frames processed in flight (a busy host does fewer per second)
+        f.wait(lambda: f.status()["counters"]["frames"] >= n0 + 25, 30, "25 frames processed in flight")
         kill_t = time.monotonic()
         rc = f.stop_app(sig)
         if sig == signal.SIGTERM:
