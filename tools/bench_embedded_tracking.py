@@ -6,7 +6,8 @@
 Both variants are built in this one process and timed INTERLEAVED (old, new, old, new ...) on the
 same 544x960 frame, so a load spike from other jobs hits both alike; reported per variant: median,
 min and p90 ms and fps of ``Perception.process`` for batch 1 (no mask) and the masked re-feed
-(mask box given: the path the app runs while tracking), and the new/old ratios.
+(mask box given: the path the app runs while tracking), the process CPU time per frame (all threads;
+less sensitive to other jobs than wall time), and the new/old ratios.
 
 * ``old``: the whole target-masked frame stacked with the live frame (a 2-image backbone batch),
   full-frame proposals on every frame (the behaviour before the tracking-path work);
@@ -68,6 +69,7 @@ def main(argv=None) -> int:
     }
     cases = {"batch1_no_mask": None, "masked_refeed": mask_box}
     ts = {(v, c): [] for v in variants for c in cases}
+    cpu = {(v, c): [] for v in variants for c in cases}  # process CPU time (all threads): load-robust
     for v, per in variants.items():  # warm-up (oneDNN primitives, allocations)
         for c, m in cases.items():
             for _ in range(2):
@@ -76,9 +78,10 @@ def main(argv=None) -> int:
     while time.perf_counter() < t_end or min(len(x) for x in ts.values()) < 5:
         for c, m in cases.items():
             for v, per in variants.items():
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 per.process(frame, m)
                 ts[(v, c)].append(time.perf_counter() - t0)
+                cpu[(v, c)].append(time.process_time() - c0)
     out = {"command": "python tools/bench_embedded_tracking.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "machine": machine(), "image": desc, "mask_box_xywh_px": [float(x) for x in mask_box],
            "torch_threads": torch.get_num_threads(), "feature_input_wh": list(common["feature_input_wh"]),
@@ -88,11 +91,14 @@ def main(argv=None) -> int:
            "results": {}}
     for c in cases:
         o, n = stats(ts[("old", c)]), stats(ts[("new", c)])
+        for st, v in ((o, "old"), (n, "new")):
+            st["cpu_ms_median"] = round(1000 * sorted(cpu[(v, c)])[len(cpu[(v, c)]) // 2], 2)
         out["results"][c] = {"old": o, "new": n, "ratio_new_over_old_median": round(n["median_ms"] / o["median_ms"], 3),
                              "ratio_new_over_old_min": round(n["min_ms"] / o["min_ms"], 3)}
         print(f"{c:16s} old median {o['median_ms']:6.1f} ms (min {o['min_ms']:5.1f}, {o['fps_median']:5.1f} fps)   "
               f"new median {n['median_ms']:6.1f} ms (min {n['min_ms']:5.1f}, {n['fps_median']:5.1f} fps)   "
-              f"new/old {out['results'][c]['ratio_new_over_old_median']:.2f}", file=sys.stderr)
+              f"new/old {out['results'][c]['ratio_new_over_old_median']:.2f}   CPU ms/frame old {o['cpu_ms_median']:.1f} "
+              f"new {n['cpu_ms_median']:.1f}", file=sys.stderr)
     for per in variants.values():
         per.detector.close()
     text = json.dumps(out, indent=1)

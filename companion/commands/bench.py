@@ -1,7 +1,8 @@
 """`companion bench [--out FILE] [--backends ...] [--seconds S]`: perception speed on this machine.
 
 For each backend: ms per 544x960 frame through ``Perception.process`` with batch 1 (no mask) and
-with the 2-image batch (live frame + target-masked copy, the paper's re-feed), the cost of the
+with the 2-image batch (live frame + target-masked copy, the paper's re-feed; embedded: the profile's
+tracking path -- masked crop, gate-region proposals -- next to the legacy whole-masked-frame batch), the cost of the
 multi-scale feature sampling for 30 and 300 boxes, and the process's peak memory (RSS).  Each
 backend runs in its own subprocess so that its peak RSS is its own.  FastSAM / ONNX run with random
 weights (speed does not depend on the weights).  Output: JSON with the machine description.
@@ -165,6 +166,17 @@ def _one(name: str, args) -> dict:
     res["batch1_no_mask"] = _time(b1, args.seconds)
     res["batch2_masked_refeed"] = _time(b2, args.seconds)
     res["batch2_fps"] = round(1000.0 / res["batch2_masked_refeed"]["median_ms"], 1)
+    if name == "embedded":
+        # side by side in the same process: the pre-tracking-path re-feed (the whole masked frame
+        # stacked with the live one, full-frame proposals on every frame); tools/bench_embedded_tracking.py
+        # interleaves the two for steadier ratios
+        res["tracking_path"] = {k: getattr(p, k) for k in ("masked_crop", "masked_crop_margin_px", "full_search_every")}
+        legacy = build_perception(prof.with_overrides({"perception.backend": "embedded", "perception.masked_crop": False,
+                                                       "perception.full_search_every": 1}))
+        res["legacy_batch2_whole_masked_frame"] = _time(lambda: legacy.process(frame, mask_box), args.seconds)
+        res["batch2_over_legacy_median"] = round(res["batch2_masked_refeed"]["median_ms"]
+                                                 / res["legacy_batch2_whole_masked_frame"]["median_ms"], 3)
+        legacy.detector.close()
     res["detections_batch1"] = len(last["d"])
     res["detections_batch2"] = len(last["d2"])
     if hasattr(perc, "detector"):
@@ -179,9 +191,15 @@ def _one(name: str, args) -> dict:
         if name == "embedded":
             import cv2  # noqa: F401
 
+            crop, origin = det.masked_crop_of(det._small(img), mask_box, (img.shape[1], img.shape[0]))
+            res["masked_crop_wh"] = [int(crop.shape[1]), int(crop.shape[0])]
             res["embedded_parts"] = {
                 "proposals_full_frame": _time(lambda: det._propose(img, None), min(args.seconds, 2.0)),
                 "proposals_gated_with_window": _time(lambda: det._propose(img, mask_box), min(args.seconds, 2.0)),
+                "proposals_gate_region_with_window": _time(lambda: det._propose(img, mask_box, False),
+                                                           min(args.seconds, 2.0)),
+                "backbone_masked_crop": _time(lambda: det._forward(crop[None], det.crop_replicate_sides(crop, origin)),
+                                              min(args.seconds, 2.0)),
                 "backbone_batch1": _time(lambda: det.maps_for([img]), min(args.seconds, 2.0)),
                 "backbone_batch2": _time(lambda: det.maps_for([img, img]), min(args.seconds, 2.0)),
             }

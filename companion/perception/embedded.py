@@ -128,6 +128,15 @@ class EmbeddedDetector:
         crop[by0 - cy0:by1 - cy0, bx0 - cx0:bx1 - cx0] = small[by0:by1, bx0:bx1]
         return crop, (cx0, cy0)
 
+    def crop_replicate_sides(self, crop: np.ndarray, origin: tuple[int, int]):
+        """(left, right, top, bottom): the crop's sides inside the input continue the flat fill
+        (replicate padding); the input's own borders pad with zeros like the live frame's."""
+        if not self.masked_crop_replicate:
+            return None
+        w, h = self.feature_input_wh
+        ch, cw = crop.shape[:2]
+        return (origin[0] > 0, origin[0] + cw < w, origin[1] > 0, origin[1] + ch < h)
+
     def detect_masked(self, image: np.ndarray, mask_box_xywh_px: np.ndarray,
                       prior_box_xywh_px: np.ndarray | None = None) -> RawDetections:
         """The tracking path: one frame's boxes and maps plus ``target_maps``, the maps of its
@@ -144,9 +153,7 @@ class EmbeddedDetector:
             maps = self._forward(np.stack([small, crop]))
             live_maps, tmaps = [m[0] for m in maps], [m[1] for m in maps]
         else:
-            # sides inside the frame continue the flat fill (replicate), the frame's own borders pad with zeros
-            ch, cw = crop.shape[:2]
-            rep = (cx0 > 0, cx0 + cw < w, cy0 > 0, cy0 + ch < h) if self.masked_crop_replicate else None
+            rep = self.crop_replicate_sides(crop, (cx0, cy0))
             fut = self._pool.submit(self._forward, crop[None], rep) if self._pool is not None else None
             live_maps = [m[0] for m in self._forward(small[None])]
             tmaps = [m[0] for m in (fut.result() if fut is not None else self._forward(crop[None], rep))]
