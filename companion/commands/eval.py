@@ -95,7 +95,9 @@ def build_specs(trackers: list[str], ablation: bool, cap: bool, base_weights=Non
         specs.append(TrackerSpec(t, "companion" if t == "companion" else t))
     if ablation:
         for li, le, lm in PAPER_WEIGHTS:
-            o = {"tracker.lambda_iou": float(li), "tracker.lambda_ekf": float(le), "tracker.lambda_map": float(lm), **TEMPLATE_OFF}
+            # the row's lambda_ekf holds on gyro-less video too (not the profile's lambda_ekf_no_gyro)
+            o = {"tracker.lambda_iou": float(li), "tracker.lambda_ekf": float(le), "tracker.lambda_map": float(lm),
+                 "tracker.lambda_ekf_no_gyro": float(le), **TEMPLATE_OFF}
             specs.append(TrackerSpec(f"companion({li},{le},{lm})", "companion", o))
         # (3,3,4) with the template off is also "companion with its extra layer switched off"
         # for the shipped weights; any other profile weights get their own template-off run.
@@ -165,7 +167,10 @@ def run(args: argparse.Namespace) -> int:
     names = [t.strip() for t in args.trackers.split(",") if t.strip()]
     notes = [f"dataset {args.dataset}: {len(seqs)} sequences, {sum(len(s) for s in seqs)} frames",
              f"profile {base.name} (perception backend {base.perception.backend})",
-             "real sequences carry no gyro: the companion EKF predicts without rate input",
+             "real sequences carry no gyro: the companion EKF predicts without rate input"
+             + ("" if base.tracker.lambda_ekf_no_gyro is None else
+                f" and scores with lambda_ekf = tracker.lambda_ekf_no_gyro = {base.tracker.lambda_ekf_no_gyro:g}"
+                " (ablation rows: their own lambda_ekf)"),
              "companion starts from a click at the first annotated box's centre (its first box comes from the detector); "
              "peers from the first annotated box"]
     if "nanotrack" in names and not args.nanotrack_dir:
