@@ -9,6 +9,8 @@ given image points and concatenates them into one L2-normalised vector per point
 the target-masked copy of the frame (everything outside the mask box replaced by the detector's
 neutral fill) goes through the network in the SAME batch as the live frame (the paper's
 zero-extra-latency trick); its feature at the mask box centre is ``Detections.target_feature``.
+A detector with ``masked_crop`` and ``detect_masked`` (the embedded one) re-feeds the masked copy
+itself in the same call (a crop of box + margin, ``RawDetections.target_maps``).
 Boxes beyond ``max_detections`` are dropped by score, except that a detector's ``priority`` boxes
 (the proposals gated around the mask box) are kept first.
 """
