@@ -207,6 +207,7 @@ class ControllerConfig(_Section):
     target_elevation_deg: Annotated[float, Field(ge=-60.0, le=30.0)] = 0.0
     image_rate_max_pxps: Pos = 1.0e9  # bound on the box-centre rate in the error derivatives (a box jump is no motion)
     correction_jerk_max_mps3: Pos = 1.0e9  # slew limit on the lateral / vertical corrections (thrust slew)
+    vertical_accel_max_mps2: Pos | None = None  # bound on the vertical correction alone; None = lateral_accel_max_mps2
     standoff: StandoffConfig = StandoffConfig()
 
     @model_validator(mode="after")
