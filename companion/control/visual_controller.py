@@ -229,6 +229,8 @@ class VisualController:
 
         # ---- force, thrust, yaw, attitude
         a = law.body_acceleration(self.a_theta, e_w, de_w, e_h, de_h, self.gains, cfg.lateral_accel_max_mps2)
+        if cfg.vertical_accel_max_mps2 is not None:  # the vertical channel's own, tighter authority
+            a[2] = _clip(float(a[2]), -cfg.vertical_accel_max_mps2, cfg.vertical_accel_max_mps2)
         if self._a_corr is not None and dt is not None and 0.0 < dt <= cfg.derivative_reset_dt_s:
             a[1] = law.slew(self._a_corr[0], float(a[1]), cfg.correction_jerk_max_mps3, dt)
             a[2] = law.slew(self._a_corr[1], float(a[2]), cfg.correction_jerk_max_mps3, dt)
