@@ -148,3 +148,15 @@ def test_corrections_are_slew_limited():
             assert abs(cmd.info["a_z_mps2"] - a_prev) <= cfg.correction_jerk_max_mps3 * 0.01 + 1e-9
         a_prev = cmd.info["a_z_mps2"]
     assert a_prev > 0.0
+
+
+def test_vertical_correction_has_its_own_bound():
+    cfg = IND.controller.model_copy(update={"mode": "paper", "target_elevation_deg": 0.0, "pitch_accel_mps2": 0.0})
+    assert cfg.vertical_accel_max_mps2 < cfg.lateral_accel_max_mps2
+    c = cam(0.0)
+    ctrl = VisualController(cfg, c)
+    cmd = None
+    for i in range(200):  # target far above the setpoint for 2 s: the climb saturates at the bound
+        cmd = ctrl.step(est(c.cx_px, 10.0, i * 0.01, seq=i // 10), imu(i * 0.01), i * 0.01)
+    assert math.isclose(cmd.info["a_z_mps2"], cfg.vertical_accel_max_mps2)
+    assert cmd.thrust_01 <= cfg.hover_thrust_01 * (1 + cfg.vertical_accel_max_mps2 / 9.80665) + 1e-9
