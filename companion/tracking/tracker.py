@@ -311,9 +311,8 @@ class Tracker:
             self._score = float(s[best])
         self.last_terms = {k: (v[best] if best >= 0 and len(v) else 0.0) for k, v in terms.items()}
         from_proposal = chosen is not None
-        if lead:
-            supported = from_proposal and iou_one_to_many(tmpl_box, chosen[None])[0] >= cfg.template_fuse_min_iou
-            if supported or from_proposal:  # agreeing proposal, or a re-acquisition: template follows
+        if lead:  # a chosen proposal (agreeing, or a re-acquisition the template follows) ends the wait
+            if from_proposal:
                 self._disagree_since = None
             elif self._disagree_since is None:
                 self._disagree_since = t
