@@ -172,6 +172,8 @@ class StandoffConfig(_Section):
     size_noise_rel: NonNeg = 0.0  # relative std of the measured box height (loose boxes: ~0.1-0.2)
     size_gate_sigma: NonNeg = 0.0  # reject a box height this many sigmas off the ln-size prediction (0 = off)
     size_gate_max_rejects: Annotated[int, Field(ge=1)] = 3  # consecutive rejects -> accept and restart the rate
+    size_gate_max_rejects_shrink: Annotated[int, Field(ge=1)] | None = None  # same for a box that shrank ("farther":
+                                                                           # the unsafe reading, believed later); None = as above
     speed_model_leak_per_s: NonNeg = 0.0  # model-free speed bound: v' = a_cmd - leak v, push <= leak v_max + (v_max - v)/1 s; 0 = off
     kp_psi: NonNeg | None = None  # stand-off mode's yaw gains; None = the controller's (the paper's)
     kd_psi: NonNeg | None = None
