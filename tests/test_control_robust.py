@@ -160,3 +160,22 @@ def test_vertical_correction_has_its_own_bound():
         cmd = ctrl.step(est(c.cx_px, 10.0, i * 0.01, seq=i // 10), imu(i * 0.01), i * 0.01)
     assert math.isclose(cmd.info["a_z_mps2"], cfg.vertical_accel_max_mps2)
     assert cmd.thrust_01 <= cfg.hover_thrust_01 * (1 + cfg.vertical_accel_max_mps2 / 9.80665) + 1e-9
+
+
+def test_a_shrunk_box_is_believed_later_than_a_grown_one():
+    so = IND.controller.standoff.model_copy(update={"accel_filter_s": 0.0, "size_gate_max_rejects": 2,
+                                                    "size_gate_max_rejects_shrink": 6})
+    for h_new, n_expected in ((50.0, 6), (200.0, 2)):
+        r = StandoffRegulator(so, 544, 520.0)
+        seq = 0
+        for i in range(200):
+            if i % 10 == 0:
+                seq += 1
+            r.step(i * 0.01, 100.0, seq)
+        n = 0
+        for k in range(1, 20):  # consecutive jumped frames, each 1 ms apart: the filter cannot drift
+            _, info = r.step(2.0 + 0.001 * k, h_new, seq + k)
+            n = k
+            if not info["size_gated"]:
+                break
+        assert n == n_expected

@@ -29,7 +29,8 @@ Robustness to a loose, jumpy detector (beyond the first version; each off at its
 * a height more than ``size_gate_sigma`` innovation sigmas off the filter's prediction is a box
   jump, not motion: it is not fed to the filter (a too-small box would read as "far and receding"
   and ask for full push); ``size_gate_max_rejects`` in a row are taken as a real change: the
-  filter restarts on the new size with an unknown (zero-mean) rate;
+  filter restarts on the new size with an unknown (zero-mean) rate; a box that shrank reads as
+  "farther", the unsafe direction, and may need more (``size_gate_max_rejects_shrink``);
 * a speed bound that does not trust the box at all: v_m, the integral of the forward acceleration
   the controller itself commanded (``observe_accel``), leaking at ``speed_model_leak_per_s`` (a
   conservative drag: lower leak = higher v_m = earlier cap), and the push is capped at
@@ -143,7 +144,11 @@ class StandoffRegulator:
                     and self.filter.innovation(t_s, h_px, c.size_noise_px, c.size_noise_rel) > c.size_gate_sigma):
                 self._rejects += 1
                 gated = True
-                if self._rejects >= c.size_gate_max_rejects:  # a real change of size: restart on it
+                shrink = math.log(max(h_px, 1.0)) < float(self.filter.x[0])
+                n_max = c.size_gate_max_rejects
+                if shrink and c.size_gate_max_rejects_shrink is not None:
+                    n_max = c.size_gate_max_rejects_shrink  # "farther" would speed us up: believe it later
+                if self._rejects >= n_max:  # a real change of size: restart on it
                     self.filter.reset()
                     self._rejects, gated = 0, False
             else:
