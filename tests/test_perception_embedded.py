@@ -262,3 +262,22 @@ def test_gate_region_proposals_keep_the_target():
     # region boxes stay near the prior (+-5 prior sizes)
     c = br[:, :2] + br[:, 2:] / 2
     assert np.all(np.abs(c[:, 0] - 470) <= 5 * 40 + 1) and np.all(np.abs(c[:, 1] - 280) <= 5 * 60 + 1)
+
+
+def test_live_region_keeps_boxes_and_close_features():
+    from companion.perception.base import DetectorPerception
+    from companion.perception.embedded import EmbeddedDetector
+
+    img, box = big_scene(), np.array([450, 250, 40, 60], np.float32)
+    frame = Frame(t_s=0.0, seq=0, image_bgr=img)
+    a = DetectorPerception(EmbeddedDetector((320, 192), full_search_every=2))
+    b = DetectorPerception(EmbeddedDetector((320, 192), full_search_every=2, live_region=True))
+    region, (x0, y0) = b.detector.live_region_of(b.detector._small(img), box, (960, 544))
+    assert region.shape[1] < 320 and x0 % 32 == 0 and y0 % 32 == 0
+    for _ in range(2):  # a full-search frame, then a gate-region one (the live pass on the region)
+        da, db = a.process(frame, box), b.process(frame, box)
+        assert np.allclose(da.boxes_xywh_px, db.boxes_xywh_px) and len(db) > 0
+        assert float(np.min(np.sum(da.features * db.features, axis=1))) > 0.9
+        assert float(da.target_feature @ db.target_feature) > 0.9999
+    a.detector.close()
+    b.detector.close()

@@ -34,6 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", nargs="+", default=["480x272", "384x224", "320x192"])
     ap.add_argument("--every", type=int, default=3)
     ap.add_argument("--full-every", type=int, default=1, help="full-frame proposal search every N-th frame")
+    ap.add_argument("--live-region", action="store_true", help="crop variants: live backbone on the gate region only "
+                                                                "between full searches")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     import cv2
@@ -51,7 +53,8 @@ def main(argv=None) -> int:
         dims, _, crop = size.partition(":crop")
         w, h = (int(v) for v in dims.split("x"))
         det = EmbeddedDetector(feature_input_wh=(w, h), parallel=False, masked_crop=bool(crop),
-                               masked_crop_margin_px=int(crop or 0), full_search_every=args.full_every)
+                               masked_crop_margin_px=int(crop or 0), full_search_every=args.full_every,
+                               live_region=args.live_region)
         tot = {"frames": 0, "top1": 0, "recall": 0, "chance": 0.0}
         per = {}
         for seq in seqs:

@@ -43,6 +43,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: the profile's perception.threads)")
     ap.add_argument("--profile", default="indoor")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--live-region", action="store_true", help="also time 'new+live_region' (opt-in: the live "
+                                                              "backbone on the gate region between full searches)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import torch
@@ -67,6 +69,10 @@ def main(argv=None) -> int:
                                                    masked_crop_margin_px=p.masked_crop_margin_px,
                                                    full_search_every=p.full_search_every), p.max_detections),
     }
+    if args.live_region:
+        variants["new+live_region"] = DetectorPerception(EmbeddedDetector(
+            **common, masked_crop=p.masked_crop, masked_crop_margin_px=p.masked_crop_margin_px,
+            full_search_every=p.full_search_every, live_region=True), p.max_detections)
     cases = {"batch1_no_mask": None, "masked_refeed": mask_box}
     ts = {(v, c): [] for v in variants for c in cases}
     cpu = {(v, c): [] for v in variants for c in cases}  # process CPU time (all threads): load-robust
@@ -90,15 +96,22 @@ def main(argv=None) -> int:
            "malloc_env": {k: os.environ.get(k) for k in ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_")},
            "results": {}}
     for c in cases:
-        o, n = stats(ts[("old", c)]), stats(ts[("new", c)])
-        for st, v in ((o, "old"), (n, "new")):
+        row = {}
+        for v in variants:
+            st = stats(ts[(v, c)])
             st["cpu_ms_median"] = round(1000 * sorted(cpu[(v, c)])[len(cpu[(v, c)]) // 2], 2)
-        out["results"][c] = {"old": o, "new": n, "ratio_new_over_old_median": round(n["median_ms"] / o["median_ms"], 3),
-                             "ratio_new_over_old_min": round(n["min_ms"] / o["min_ms"], 3)}
-        print(f"{c:16s} old median {o['median_ms']:6.1f} ms (min {o['min_ms']:5.1f}, {o['fps_median']:5.1f} fps)   "
-              f"new median {n['median_ms']:6.1f} ms (min {n['min_ms']:5.1f}, {n['fps_median']:5.1f} fps)   "
-              f"new/old {out['results'][c]['ratio_new_over_old_median']:.2f}   CPU ms/frame old {o['cpu_ms_median']:.1f} "
-              f"new {n['cpu_ms_median']:.1f}", file=sys.stderr)
+            row[v] = st
+        o = row["old"]
+        for v in variants:
+            if v != "old":
+                row[f"ratio_{v}_over_old_median"] = round(row[v]["median_ms"] / o["median_ms"], 3)
+                row[f"ratio_{v}_over_old_min"] = round(row[v]["min_ms"] / o["min_ms"], 3)
+        out["results"][c] = row
+        for v in variants:
+            st = row[v]
+            print(f"{c:16s} {v:16s} median {st['median_ms']:6.1f} ms  min {st['min_ms']:5.1f}  p90 {st['p90_ms']:6.1f}  "
+                  f"{st['fps_median']:5.1f} fps (at min {st['fps_at_min']:5.1f})  CPU {st['cpu_ms_median']:5.1f} ms"
+                  + (f"  /old {row[f'ratio_{v}_over_old_median']:.2f}" if v != "old" else ""), file=sys.stderr)
     for per in variants.values():
         per.detector.close()
     text = json.dumps(out, indent=1)

@@ -32,7 +32,8 @@ class EmbeddedDetector:
     def __init__(self, feature_input_wh: tuple[int, int] = (480, 272), proposal_long_side_px: int = 480,
                  device: str = "cpu", weights_path: str | None = None, parallel: bool = True,
                  window_factor: float = 4.0, masked_crop: bool = True, masked_crop_margin_px: int = 64,
-                 full_search_every: int = 1, masked_crop_replicate: bool = True):
+                 full_search_every: int = 1, masked_crop_replicate: bool = True, live_region: bool = False,
+                 live_region_margin_px: int = 32):
         self.feature_input_wh = (int(feature_input_wh[0]), int(feature_input_wh[1]))
         if min(self.feature_input_wh) < 32:
             raise PerceptionError(f"feature input {self.feature_input_wh} too small (>= 32 px per side)")
@@ -56,6 +57,9 @@ class EmbeddedDetector:
         self.masked_crop = bool(masked_crop)
         self.masked_crop_margin_px = int(masked_crop_margin_px)
         self.masked_crop_replicate = bool(masked_crop_replicate)
+        # opt-in: on gate-region frames the live backbone pass covers only that region (+ margin)
+        self.live_region = bool(live_region)
+        self.live_region_margin_px = int(live_region_margin_px)
         self.full_search_every = max(int(full_search_every), 1)
         self._since_full = 10 ** 9  # the first frame with a prior is a full search
         self._full_requested = False
@@ -128,6 +132,25 @@ class EmbeddedDetector:
         crop[by0 - cy0:by1 - cy0, bx0 - cx0:bx1 - cx0] = small[by0:by1, bx0:bx1]
         return crop, (cx0, cy0)
 
+    def live_region_of(self, small: np.ndarray, prior_box_xywh_px: np.ndarray, size_wh: tuple[int, int]):
+        """The live input cut to the gate-region proposals' area + ``live_region_margin_px`` (on the
+        stride-32 grid): every box of a gate-region frame lies inside it.  (crop, (x0, y0))."""
+        from companion.perception.proposals import REGION_FACTOR
+
+        w, h = self.feature_input_wh
+        W, H = size_wh
+        sx, sy = w / W, h / H
+        x, y, bw, bh = (float(v) for v in prior_box_xywh_px)
+        cx, cy, hw, hh = x + bw / 2, y + bh / 2, REGION_FACTOR * max(bw, 1.0) / 2, REGION_FACTOR * max(bh, 1.0) / 2
+        m, g = self.live_region_margin_px, 32
+        x0 = max(int(np.floor((cx - hw) * sx)) - m, 0) // g * g
+        y0 = max(int(np.floor((cy - hh) * sy)) - m, 0) // g * g
+        x1 = min(-(-(int(np.ceil((cx + hw) * sx)) + m) // g) * g, w)
+        y1 = min(-(-(int(np.ceil((cy + hh) * sy)) + m) // g) * g, h)
+        if x1 - x0 < g or y1 - y0 < g or (x1 - x0) * (y1 - y0) >= 0.8 * w * h:
+            return small, (0, 0)
+        return np.ascontiguousarray(small[y0:y1, x0:x1]), (x0, y0)
+
     def crop_replicate_sides(self, crop: np.ndarray, origin: tuple[int, int]):
         """(left, right, top, bottom): the crop's sides inside the input continue the flat fill
         (replicate padding); the input's own borders pad with zeros like the live frame's."""
@@ -149,16 +172,20 @@ class EmbeddedDetector:
         small = self._small(image)
         crop, (cx0, cy0) = self.masked_crop_of(small, mask_box_xywh_px, (W, H))
         scale = (w / W, h / H)
-        if crop.shape[:2] == small.shape[:2]:  # the crop is the whole input: literally one batch
+        live, (lx0, ly0) = small, (0, 0)
+        if self.live_region and not full and prior_box_xywh_px is not None:
+            live, (lx0, ly0) = self.live_region_of(small, prior_box_xywh_px, (W, H))
+        if crop.shape[:2] == small.shape[:2] and live is small:  # the crop is the whole input: one batch
             maps = self._forward(np.stack([small, crop]))
             live_maps, tmaps = [m[0] for m in maps], [m[1] for m in maps]
         else:
             rep = self.crop_replicate_sides(crop, (cx0, cy0))
             fut = self._pool.submit(self._forward, crop[None], rep) if self._pool is not None else None
-            live_maps = [m[0] for m in self._forward(small[None])]
+            live_maps = [m[0] for m in self._forward(live[None])]
             tmaps = [m[0] for m in (fut.result() if fut is not None else self._forward(crop[None], rep))]
         b, s, p = prop.result() if prop is not None else self._propose(image, prior_box_xywh_px, full)
-        return RawDetections(boxes_xywh_px=b, scores=s, maps=FeatureMaps(maps=live_maps, scale_xy=scale), priority=p,
+        return RawDetections(boxes_xywh_px=b, scores=s, priority=p,
+                             maps=FeatureMaps(maps=live_maps, scale_xy=scale, offset_xy=(-float(lx0), -float(ly0))),
                              target_maps=FeatureMaps(maps=tmaps, scale_xy=scale, offset_xy=(-float(cx0), -float(cy0))))
 
     def detect(self, images: Sequence[np.ndarray], prior_box_xywh_px: np.ndarray | None = None,
