@@ -65,7 +65,7 @@ def test_camera_looking_down_flies_above_the_target():
 
 
 def test_elevation_keeps_a_constant_height_above_the_target():
-    """tan eps = tan eps* h / h*: d tan eps is the same at every range d (h = f H / d)."""
+    """tan eps = tan eps* min(h / h*, 1): d tan eps is the same at every range d >= d* (h = f H / d)."""
     cfg = IND.controller.model_copy(update={"target_elevation_deg": -15.0, "mode": "paper"})
     c = cam(-15.0)
     ctrl = VisualController(cfg, c)
@@ -73,10 +73,12 @@ def test_elevation_keeps_a_constant_height_above_the_target():
     h_star = cfg.standoff.target_height_frac * c.height_px
     d_star = c.fy_px * H / h_star
     want = d_star * math.tan(math.radians(15.0))
-    for d in (3.0, 6.0, 12.0):
+    for d in (1.01 * d_star, 6.0, 12.0):
         h = c.fy_px * H / d
         eps = ctrl._elevation(np.array([0.0, 0.0, 50.0, h]))
         assert math.isclose(-d * math.tan(eps), want, rel_tol=1e-9)
+    # inside the stand-off the elevation stays eps* (no climb on a box grown by the top face)
+    assert math.isclose(ctrl._elevation(np.array([0.0, 0.0, 50.0, 2.0 * h_star])), math.radians(-15.0))
 
 
 def test_sim_gives_the_app_the_simulated_camera():

@@ -26,9 +26,9 @@ an :class:`AttitudeThrust` for PX4 (q FRD->NED, thrust 0..1).  What it promises:
   stand-off mode the speed the controller itself commanded bounds the push (standoff.py).
 * Flying height (target_elevation_deg = eps*, with the camera mount pitch mu): the setpoint is
   s_y = c_y + f_y tan(theta + mu - eps) (law.py), the line of sight's elevation eps scaled with the
-  target's apparent size, tan eps = tan eps* min(h / h*, 1.5) (h* the stand-off box height).  As
+  target's apparent size, tan eps = tan eps* min(h / h*, 1) (h* the stand-off box height).  As
   h / h* = d* / d, the height above the target's centre, d tan eps = d* tan eps*, is the same at
-  every range: far away the drone does not climb to see the target |eps*| below it, and it
+  every range beyond the stand-off (and lower inside it): far away the drone does not climb to see the target |eps*| below it, and it
   arrives at the stand-off |eps*| above it (with mu = eps*, the target then sits at the image
   centre).  eps* = 0 is the paper's setpoint (the target on the horizon).
 
@@ -121,7 +121,10 @@ class VisualController:
             return 0.0
         f = self.standoff.filter
         h = math.exp(float(f.x[0])) if f.ready else float(box[3])  # gated, smoothed in stand-off mode
-        ratio = min(max(h / self.standoff.h_star_px, 0.0), 1.5)
+        # capped at 1: inside the stand-off (or with a box grown by the target's top face seen from
+        # above, or by context) eps stays eps*; a larger eps there would climb, see more of the top,
+        # grow the box and climb again (measured: 3.2-3.9 m under a 2.8 m ceiling with a 1.5 cap)
+        ratio = min(max(h / self.standoff.h_star_px, 0.0), 1.0)
         return math.atan(math.tan(eps0) * ratio)
 
     # ------------------------------------------------------------------ the step
