@@ -174,6 +174,9 @@ class StandoffConfig(_Section):
     size_gate_max_rejects: Annotated[int, Field(ge=1)] = 3  # consecutive rejects -> accept and restart the rate
     size_gate_max_rejects_shrink: Annotated[int, Field(ge=1)] | None = None  # same for a box that shrank ("farther":
                                                                            # the unsafe reading, believed later); None = as above
+    aspect_tol: NonNeg = 0.0  # box aspect h/w beyond [1/tol, tol] x its running reference = a part / a wrong box:
+                              # not fed to the size filter, and the push may only brake (0 = off)
+    aspect_ref_s: Pos = 3.0  # time constant of that reference (viewpoint changes are slow)
     speed_model_leak_per_s: NonNeg = 0.0  # model-free speed bound: v' = a_cmd - leak v, push <= leak v_max + (v_max - v)/1 s; 0 = off
     kp_psi: NonNeg | None = None  # stand-off mode's yaw gains; None = the controller's (the paper's)
     kd_psi: NonNeg | None = None
