@@ -181,3 +181,22 @@ def test_a_shrunk_box_is_believed_later_than_a_grown_one():
             if not info["size_gated"]:
                 break
         assert n == n_expected
+
+
+def test_a_box_of_implausible_aspect_only_brakes():
+    """The detector's part-of-the-target boxes change the aspect abruptly (26 x 116 px where the
+    bin was 98 x 189): not fed to the size filter, and the push may not be positive."""
+    so = IND.controller.standoff.model_copy(update={"accel_filter_s": 0.0, "aspect_tol": 1.3})
+    r = StandoffRegulator(so, 544, 520.0)
+    seq = 0
+    for i in range(200):  # a far, plausible box: the regulator pushes
+        if i % 10 == 0:
+            seq += 1
+        a, info = r.step(i * 0.01, 60.0, seq, 30.0)
+    assert a > 0.0 and not info["aspect_implausible"]
+    h_before = math.exp(r.filter.x[0])
+    a, info = r.step(2.0, 25.0, seq + 1, 25.0)  # a square part: aspect 1 vs 2
+    assert info["aspect_implausible"] and info["size_gated"] and a <= 0.0
+    assert math.isclose(math.exp(r.filter.x[0]), h_before, rel_tol=0.02)
+    a, info = r.step(2.1, 61.0, seq + 2, 30.0)  # the whole target again
+    assert not info["aspect_implausible"] and a > 0.0

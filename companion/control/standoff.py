@@ -31,6 +31,10 @@ Robustness to a loose, jumpy detector (beyond the first version; each off at its
   and ask for full push); ``size_gate_max_rejects`` in a row are taken as a real change: the
   filter restarts on the new size with an unknown (zero-mean) rate; a box that shrank reads as
   "farther", the unsafe direction, and may need more (``size_gate_max_rejects_shrink``);
+* a box whose aspect h / w leaves [1/aspect_tol, aspect_tol] times its running reference (time
+  constant aspect_ref_s, set by the first box) is a part of the target or another object (the
+  embedded detector near the bin: 26 x 116 px or 72 x 72 px where the bin was 98 x 189): its
+  height is not fed to the filter and the push may only brake until the aspect is plausible again;
 * a speed bound that does not trust the box at all: v_m, the integral of the forward acceleration
   the controller itself commanded (``observe_accel``), leaking at ``speed_model_leak_per_s`` (a
   conservative drag: lower leak = higher v_m = earlier cap), and the push is capped at
@@ -120,6 +124,8 @@ class StandoffRegulator:
         self._a: float | None = None
         self._t: float | None = None
         self._rejects = 0
+        self._log_aspect_ref: float | None = None
+        self._implausible = False
 
     def observe_accel(self, t_s: float, a_fwd_mps2: float) -> None:
         """The forward (heading-frame) acceleration the controller commanded at t_s, after its limits:
@@ -133,14 +139,32 @@ class StandoffRegulator:
                 self.v_model *= math.exp(-leak * dt)
         self._t_acc = t_s
 
-    def step(self, t_s: float, h_px: float, key) -> tuple[float, dict]:
+    def _aspect_plausible(self, t_s: float, h_px: float, w_px: float | None) -> bool:
+        c = self.cfg
+        if c.aspect_tol <= 0.0 or w_px is None or not (w_px > 0.0 and h_px > 0.0):
+            return True
+        la = math.log(h_px / w_px)
+        if self._log_aspect_ref is None:
+            self._log_aspect_ref, self._t_aspect = la, t_s
+            return True
+        ok = abs(la - self._log_aspect_ref) <= math.log(max(c.aspect_tol, 1.0 + 1e-9))
+        if ok:  # follow slow viewpoint changes with plausible boxes only
+            k = min(1.0, max(0.0, t_s - self._t_aspect) / c.aspect_ref_s)
+            self._log_aspect_ref += k * (la - self._log_aspect_ref)
+        self._t_aspect = t_s
+        return ok
+
+    def step(self, t_s: float, h_px: float, key, w_px: float | None = None) -> tuple[float, dict]:
         """``h_px``: the newest measured box height; ``key`` changes when it is a new measurement
         (the frame sequence number): otherwise the filter only predicts."""
         c = self.cfg
         gated = False
         if key != self._last_key or not self.filter.ready:
             self._last_key = key
-            if (c.size_gate_sigma > 0.0 and self.filter.ready
+            self._implausible = not self._aspect_plausible(t_s, h_px, w_px)
+            if self._implausible and self.filter.ready:
+                gated = True
+            elif (c.size_gate_sigma > 0.0 and self.filter.ready
                     and self.filter.innovation(t_s, h_px, c.size_noise_px, c.size_noise_rel) > c.size_gate_sigma):
                 self._rejects += 1
                 gated = True
@@ -155,6 +179,8 @@ class StandoffRegulator:
                 self._rejects = 0
             if gated:
                 self.filter.predict(t_s)
+                if self._implausible:
+                    self._rejects = 0
             else:
                 self.filter.update(t_s, h_px, c.size_noise_px, c.size_noise_rel)
         else:
@@ -176,6 +202,8 @@ class StandoffRegulator:
         # away a small box's noisy growth rate would be amplified into pitch jitter
         a = c.gain_rate_mps * (eta_ref - eta) / max(rho, RHO_GAIN_MIN)
         a = min(max(a, -c.accel_max_mps2), c.accel_max_mps2)
+        if self._implausible:
+            a = min(a, 0.0)  # not the whole target: brake or hold, never push on it
         a_speed = math.inf
         if c.speed_model_leak_per_s > 0.0:  # the box-free speed bound (module doc)
             a_speed = c.speed_model_leak_per_s * c.speed_max_mps + (c.speed_max_mps - self.v_model) / 1.0
@@ -191,5 +219,5 @@ class StandoffRegulator:
         info = {"standoff_rho": rho, "standoff_e": e, "eta_1ps": eta,
                 "ttc_s": (1.0 / eta) if eta > 1e-6 else math.inf, "closing_speed_mps": v_hat, "eta_ref_1ps": eta_ref,
                 "a_bar_mps2": a, "v_model_mps": self.v_model, "a_speed_max_mps2": a_speed,
-                "size_gated": gated}
+                "size_gated": gated, "aspect_implausible": self._implausible}
         return a, info

@@ -216,7 +216,8 @@ class VisualController:
                 mb = np.asarray(mb, dtype=float) if mb is not None else box
                 h_px = float(mb[3]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[3] > 0) else float(box[3])
                 key = estimate.frame_seq if estimate.frame_seq >= 0 else tuple(np.round(mb, 3))
-                a_bar, sinfo = self.standoff.step(t_s, h_px, key)
+                w_px = float(mb[2]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[2] > 0) else None
+                a_bar, sinfo = self.standoff.step(t_s, h_px, key, w_px)
                 info.update(sinfo)
                 # a fixed camera pitches with the push: bound it so the box stays in the view
                 half_box = math.atan2(0.5 * float(box[3]), self.camera.fy_px)
