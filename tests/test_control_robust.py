@@ -186,7 +186,8 @@ def test_a_shrunk_box_is_believed_later_than_a_grown_one():
 def test_a_box_of_implausible_aspect_only_brakes():
     """The detector's part-of-the-target boxes change the aspect abruptly (26 x 116 px where the
     bin was 98 x 189): not fed to the size filter, and the push may not be positive."""
-    so = IND.controller.standoff.model_copy(update={"accel_filter_s": 0.0, "aspect_tol": 1.3})
+    so = IND.controller.standoff.model_copy(update={"accel_filter_s": 0.0, "aspect_tol": 1.3,
+                                                    "speed_model_leak_per_s": 0.0})
     r = StandoffRegulator(so, 544, 520.0)
     seq = 0
     for i in range(200):  # a far, plausible box: the regulator pushes
@@ -197,6 +198,9 @@ def test_a_box_of_implausible_aspect_only_brakes():
     h_before = math.exp(r.filter.x[0])
     a, info = r.step(2.0, 25.0, seq + 1, 25.0)  # a square part: aspect 1 vs 2
     assert info["aspect_implausible"] and info["size_gated"] and a <= 0.0
+    r.v_model = 1.0  # moving forward at the speed we commanded: brake it
+    a, info = r.step(2.05, 25.0, seq + 11, 25.0)
+    assert math.isclose(a, -1.0)
     assert math.isclose(math.exp(r.filter.x[0]), h_before, rel_tol=0.02)
     a, info = r.step(2.1, 61.0, seq + 2, 30.0)  # the whole target again
     assert not info["aspect_implausible"] and a > 0.0

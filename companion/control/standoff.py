@@ -34,7 +34,8 @@ Robustness to a loose, jumpy detector (beyond the first version; each off at its
 * a box whose aspect h / w leaves [1/aspect_tol, aspect_tol] times its running reference (time
   constant aspect_ref_s, set by the first box) is a part of the target or another object (the
   embedded detector near the bin: 26 x 116 px or 72 x 72 px where the bin was 98 x 189): its
-  height is not fed to the filter and the push may only brake until the aspect is plausible again;
+  height is not fed to the filter and the push brakes the commanded speed (v_m below) to zero,
+  until the aspect is plausible again;
 * a speed bound that does not trust the box at all: v_m, the integral of the forward acceleration
   the controller itself commanded (``observe_accel``), leaking at ``speed_model_leak_per_s`` (a
   conservative drag: lower leak = higher v_m = earlier cap), and the push is capped at
@@ -203,7 +204,9 @@ class StandoffRegulator:
         a = c.gain_rate_mps * (eta_ref - eta) / max(rho, RHO_GAIN_MIN)
         a = min(max(a, -c.accel_max_mps2), c.accel_max_mps2)
         if self._implausible:
-            a = min(a, 0.0)  # not the whole target: brake or hold, never push on it
+            # not the whole target: never push on it, and brake the speed we commanded ourselves
+            # (v_model, box-free) to zero in ~1 s — a zero push alone coasts on (little drag)
+            a = min(a, -max(self.v_model, 0.0) / 1.0)
         a_speed = math.inf
         if c.speed_model_leak_per_s > 0.0:  # the box-free speed bound (module doc)
             a_speed = c.speed_model_leak_per_s * c.speed_max_mps + (c.speed_max_mps - self.v_model) / 1.0
