@@ -67,7 +67,8 @@ def main(argv=None) -> int:
         "old": DetectorPerception(EmbeddedDetector(**common, masked_crop=False, full_search_every=1), p.max_detections),
         "new": DetectorPerception(EmbeddedDetector(**common, masked_crop=p.masked_crop,
                                                    masked_crop_margin_px=p.masked_crop_margin_px,
-                                                   full_search_every=p.full_search_every), p.max_detections),
+                                                   full_search_every=p.full_search_every,
+                                                   live_region=p.live_region), p.max_detections),
     }
     if args.live_region:
         variants["new+live_region"] = DetectorPerception(EmbeddedDetector(
@@ -92,6 +93,7 @@ def main(argv=None) -> int:
            "machine": machine(), "image": desc, "mask_box_xywh_px": [float(x) for x in mask_box],
            "torch_threads": torch.get_num_threads(), "feature_input_wh": list(common["feature_input_wh"]),
            "new_settings": {"masked_crop": p.masked_crop, "masked_crop_margin_px": p.masked_crop_margin_px,
+                            "live_region": p.live_region,
                             "full_search_every": p.full_search_every},
            "malloc_env": {k: os.environ.get(k) for k in ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_")},
            "results": {}}

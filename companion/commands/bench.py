@@ -170,9 +170,10 @@ def _one(name: str, args) -> dict:
         # side by side in the same process: the pre-tracking-path re-feed (the whole masked frame
         # stacked with the live one, full-frame proposals on every frame); tools/bench_embedded_tracking.py
         # interleaves the two for steadier ratios
-        res["tracking_path"] = {k: getattr(p, k) for k in ("masked_crop", "masked_crop_margin_px", "full_search_every")}
+        res["tracking_path"] = {k: getattr(p, k) for k in ("masked_crop", "masked_crop_margin_px", "full_search_every",
+                                                           "live_region")}
         legacy = build_perception(prof.with_overrides({"perception.backend": "embedded", "perception.masked_crop": False,
-                                                       "perception.full_search_every": 1}))
+                                                       "perception.full_search_every": 1, "perception.live_region": False}))
         res["legacy_batch2_whole_masked_frame"] = _time(lambda: legacy.process(frame, mask_box), args.seconds)
         res["batch2_over_legacy_median"] = round(res["batch2_masked_refeed"]["median_ms"]
                                                  / res["legacy_batch2_whole_masked_frame"]["median_ms"], 3)
