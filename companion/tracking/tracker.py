@@ -311,11 +311,10 @@ class Tracker:
             self._score = float(s[best])
         self.last_terms = {k: (v[best] if best >= 0 and len(v) else 0.0) for k, v in terms.items()}
         from_proposal = chosen is not None
-        if lead:  # a chosen proposal (agreeing, or a re-acquisition the template follows) ends the wait
-            if from_proposal:
-                self._disagree_since = None
-            elif self._disagree_since is None:
-                self._disagree_since = t
+        if not lead or from_proposal:  # a chosen proposal (agreeing, or a re-acquisition) ends the wait
+            self._disagree_since = None
+        elif self._disagree_since is None:
+            self._disagree_since = t
         if use_tmpl:
             chosen = self.refiner.fuse(chosen, tmpl_box, tmpl_conf, self.state == TrackState.TRACKING)
             if chosen is not None and not from_proposal:
