@@ -204,3 +204,17 @@ def test_a_box_of_implausible_aspect_only_brakes():
     assert math.isclose(math.exp(r.filter.x[0]), h_before, rel_tol=0.02)
     a, info = r.step(2.1, 61.0, seq + 2, 30.0)  # the whole target again
     assert not info["aspect_implausible"] and a > 0.0
+
+
+def test_a_box_of_implausible_aspect_is_not_chased():
+    cfg = IND.controller.model_copy(update={"mode": "standoff", "target_elevation_deg": 0.0})
+    cfg = cfg.model_copy(update={"standoff": cfg.standoff.model_copy(update={"aspect_tol": 1.3})})
+    c = cam(0.0)
+    ctrl = VisualController(cfg, c)
+    for i in range(100):  # a plausible 40 x 80 box, centred
+        cmd = ctrl.step(est(c.cx_px, c.cy_px, i * 0.01, w=40, h=80, seq=i // 10), imu(i * 0.01), i * 0.01)
+    for i in range(100, 200):  # a flat 90 x 25 part, far below and to the left: not followed
+        cmd = ctrl.step(est(c.cx_px - 200, c.cy_px + 200, i * 0.01, w=90, h=25, seq=i // 10), imu(i * 0.01), i * 0.01)
+        assert cmd.info["aspect_implausible"]
+    assert abs(cmd.info["a_z_mps2"]) < 1e-9 and abs(cmd.info["a_y_mps2"]) < 1e-9
+    assert cmd.info["yaw_offset_rad"] == 0.0 and cmd.info["a_bar_mps2"] <= 0.0

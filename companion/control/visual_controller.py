@@ -23,7 +23,9 @@ an :class:`AttitudeThrust` for PX4 (q FRD->NED, thrust 0..1).  What it promises:
   time since the previous measurement (a 5 Hz box that moved 20 px is 100 px/s, not 2000 px/s), and
   the rate is bounded by image_rate_max_pxps; the lateral / vertical corrections are slew-limited
   (correction_jerk_max_mps3: a bounded thrust slew, no bang-bang between the thrust limits); in
-  stand-off mode the speed the controller itself commanded bounds the push (standoff.py).
+  stand-off mode the speed the controller itself commanded bounds the push (standoff.py), and a box
+  of implausible aspect (a part of the target) is not followed: push brakes, the lateral / vertical
+  corrections slew to zero and the heading holds until a plausible box returns.
 * Flying height (target_elevation_deg = eps*, with the camera mount pitch mu): the setpoint is
   s_y = c_y + f_y tan(theta + mu - eps) (law.py), the line of sight's elevation eps scaled with the
   target's apparent size, tan eps = tan eps* min(h / h*, 1) (h* the stand-off box height).  As
@@ -233,6 +235,12 @@ class VisualController:
 
         # ---- force, thrust, yaw, attitude
         a = law.body_acceleration(self.a_theta, e_w, de_w, e_h, de_h, self.gains, cfg.lateral_accel_max_mps2)
+        implausible = bool(info.get("aspect_implausible", False))
+        if implausible:
+            # the box is a part of the target or another object (stand-off's aspect check): its
+            # centre is no measurement of the target's, so do not chase it (seen: down to the floor)
+            # — the corrections slew to zero and the heading holds until a plausible box returns
+            a[1] = a[2] = 0.0
         if cfg.vertical_accel_max_mps2 is not None:  # the vertical channel's own, tighter authority
             a[2] = _clip(float(a[2]), -cfg.vertical_accel_max_mps2, cfg.vertical_accel_max_mps2)
         if self._a_corr is not None and dt is not None and 0.0 < dt <= cfg.derivative_reset_dt_s:
@@ -241,6 +249,8 @@ class VisualController:
         yaw_max = math.radians(cfg.yaw_rate_max_degps) / cfg.px4_yaw_p
         psi_d = law.desired_yaw(psi, e_w, de_w, self.gains, dt_yaw, yaw_max)
         yaw_off = math.remainder(psi_d - psi, 2 * math.pi)
+        if implausible:
+            yaw_off, psi_d = 0.0, psi
         if state == TrackState.COASTING:
             # bounded by the last tracked correction, and fading with the push: a correction held
             # for the whole coast (2 s) would integrate into metres of drift on a stale prediction
