@@ -91,7 +91,7 @@ class PerceptionConfig(_Section):
     masked_crop_margin_px: Annotated[int, Field(ge=0, le=4096)] = 64  # ... margin in backbone-input px
     # embedded, mask box given: full-frame proposals every N-th frame, only the gate's region between
     full_search_every: Annotated[int, Field(ge=1, le=1000)] = 5
-    live_region: bool = False  # embedded, between full searches: live backbone pass on the gate region only
+    live_region: bool = True  # embedded, between full searches: live backbone pass on the gate region only
     score_threshold: Unit = 0.25
     nms_iou_threshold: Unit = 0.7
     max_detections: Annotated[int, Field(gt=0, le=100000)] = 300
