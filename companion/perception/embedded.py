@@ -7,6 +7,22 @@ to ``feature_input`` (shipped profiles: 320x192; boxes do not depend on it, and 
 pick rate on the real sequences was the same as at 480x272, see tools/appearance_embedded.py).  The proposals of the live
 frame run in a worker thread WHILE the backbone runs (OpenCV and torch both release the GIL), so
 on two cores the frame costs about max(proposals, backbone) instead of their sum.
+
+The tracking path (a mask box given: :meth:`EmbeddedDetector.detect_masked`), cheap without changing
+what the tracker receives:
+
+* masked re-feed as a CROP (``masked_crop``): the masked copy is the neutral fill outside the mask
+  box, so only box + ``masked_crop_margin_px`` network pixels go through the backbone, cut from the
+  SAME resized frame, in the SAME call, at the same scale, concurrently with the live frame (worker
+  thread); its origin is on the stride-32 grid (both grids coincide) and its sides inside the input
+  are padded by replication at every layer (continuing the flat fill).  The paper's "same batch"
+  property -- this frame's target feature with no extra latency -- is kept; when the crop is the
+  whole input it is literally stacked into the live frame's batch tensor.
+* between full-frame searches (every ``full_search_every``-th frame with a prior, or after
+  :meth:`EmbeddedDetector.request_full_search`) proposals cover only the gate's region
+  (``ProposalGenerator.propose_prioritised(full=False)``); without a prior every frame is a full search.
+* ``live_region`` (profile default on): on those frames the live backbone pass also covers only that
+  region + 32 px; every returned box lies inside it.
 """
 
 from __future__ import annotations
