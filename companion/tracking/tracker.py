@@ -75,6 +75,7 @@ class Tracker:
         self._pix_lock = threading.Lock()  # the template layer's pixel work; order: _pix_lock -> _lock
         self._gen = 0  # bumped by every reset: an update that straddles a select/release is dropped
         self._gyro_seen = False  # any finite gyro sample yet (platform property: kept across targets)
+        self._pending_learn = None  # (gen, image, box) the template learns before the next locate
         self._reset()
 
     # ------------------------------------------------------------------ helpers
@@ -123,6 +124,7 @@ class Tracker:
         if self.refiner is None:
             return
         self.refiner.ready = False  # never locate with the previous target's model
+        self._pending_learn = None
         if image is not None and box is not None and gen == self._gen:
             self.refiner.start(image, box)
 
@@ -251,16 +253,22 @@ class Tracker:
                     else:
                         prior = self._last_box.copy()
                 gen = self._gen
-            # Phase 2, unlocked: layer 4, the template's own estimate of the box in this frame.
+            # Phase 2, unlocked: the template learns the previous frame's fused box (deferred to
+            # here so that nothing runs after the commit: a recording's call order stays the order
+            # in which the state changed), then layer 4, its own estimate of the box in this frame.
+            pending, self._pending_learn = self._pending_learn, None
+            if pending is not None and self.refiner is not None and pending[0] == gen:
+                self.refiner.learn(pending[1], pending[2])
             tmpl_box, tmpl_conf = (None, 0.0)
             if use_tmpl:
+                image_bgr = np.array(image_bgr, copy=True)  # kept for the deferred learn: the camera may reuse its buffer
                 tmpl_box, tmpl_conf = self.refiner.locate(image_bgr, prior)
             with self._lock:  # phase 3: association + EKF update, atomic
                 if gen != self._gen or self.state == TrackState.IDLE:
                     return self._estimate(t)  # released / re-selected meanwhile: drop this frame
                 est, learn_box = self._commit(detections, t, tmpl_box, tmpl_conf, use_tmpl)
-            if learn_box is not None:  # phase 4, unlocked: the template learns the fused box
-                self.refiner.learn(image_bgr, learn_box)
+                if learn_box is not None:  # learnt at the start of the next update (or never, on a reset)
+                    self._pending_learn = (gen, image_bgr, learn_box)
             return est
 
     def _commit(self, detections: Detections, t: float, tmpl_box, tmpl_conf: float, use_tmpl: bool):
