@@ -9,8 +9,12 @@ delegates to ``tracker`` and, before returning, hands the recorder one ``trk`` e
     {"k":"trk","op":"select_box","seq"|null,"box":[x,y,w,h],"img":bool, "out":{...}}
     {"k":"trk","op":"mask","box":[x,y,w,h]|null}      {"k":"trk","op":"release"}
 
-The app calls its tracker from two threads behind one lock, so the order of these events is the
-order of the calls; `companion replay` re-issues exactly this sequence on a fresh tracker (with
+The app calls its tracker from two threads (predict at IMU rate, update / select from the
+perception worker), and the tracker's update does its pixel work with its state lock released, so
+the order that matters is the order in which each call CHANGED the state.  A tracker with a
+``call_hook`` attribute (companion.tracking.Tracker) calls it under its state lock at exactly that
+instant, and the events are recorded from there; for any other tracker they are recorded after each
+call returns.  `companion replay` re-issues exactly this sequence on a fresh tracker (with
 re-computed detections), which is what makes a replay reproduce the live boxes.  The cost per
 call is building a small dict and a queue put.
 """
@@ -34,6 +38,31 @@ class RecordingTracker:
     def __init__(self, tracker, recorder):
         self.inner = tracker
         self.recorder = recorder
+        self._hooked = hasattr(tracker, "call_hook")
+        if self._hooked:
+            tracker.call_hook = self._on_call
+
+    def _on_call(self, op: str, est: TargetEstimate | None, **a) -> None:
+        """Under the tracker's state lock, when the call takes effect."""
+        from companion.operator.recorder import _f
+
+        if op == "predict":
+            g = a["gyro_frd_radps"]
+            g = None if g is None else [float(v) for v in np.asarray(g).reshape(-1)]
+            self._rec({"k": "trk", "op": "predict", "t": float(a["t_s"]), "gyro": g, "out": _out(est)})
+        elif op == "update":
+            d = a["detections"]
+            self._rec({"k": "trk", "op": "update", "seq": int(d.frame_seq), "t": d.t_s, "img": a["img"], "out": _out(est)})
+        elif op == "select_point":
+            d = a["detections"]
+            self._rec({"k": "trk", "op": "select_point", "seq": int(d.frame_seq), "t": d.t_s, "x": float(a["x_px"]),
+                       "y": float(a["y_px"]), "img": a["img"], "out": _out(est)})
+        elif op == "select_box":
+            d = a["detections"]
+            self._rec({"k": "trk", "op": "select_box", "seq": None if d is None else int(d.frame_seq),
+                       "box": _f(np.asarray(a["box_xywh_px"], float).reshape(-1)), "img": a["img"], "out": _out(est)})
+        elif op == "release":
+            self._rec({"k": "trk", "op": "release"})
 
     def __getattr__(self, name: str):  # cfg, state, ... of the wrapped tracker
         return getattr(self.inner, name)
@@ -47,28 +76,26 @@ class RecordingTracker:
 
     def select_point(self, detections: Detections, x_px: float, y_px: float, image_bgr=None) -> TargetEstimate:
         est = self.inner.select_point(detections, x_px, y_px, **self._kw(image_bgr))
-        self._rec({"k": "trk", "op": "select_point", "seq": int(detections.frame_seq), "t": detections.t_s,
-                   "x": float(x_px), "y": float(y_px), "img": image_bgr is not None, "out": _out(est)})
+        if not self._hooked:
+            self._on_call("select_point", est, detections=detections, x_px=x_px, y_px=y_px, img=image_bgr is not None)
         return est
 
     def select_box(self, box_xywh_px: np.ndarray, detections: Detections | None = None, image_bgr=None) -> TargetEstimate:
         est = self.inner.select_box(box_xywh_px, detections, **self._kw(image_bgr))
-        from companion.operator.recorder import _f
-
-        self._rec({"k": "trk", "op": "select_box", "seq": None if detections is None else int(detections.frame_seq),
-                   "box": _f(np.asarray(box_xywh_px, float).reshape(-1)), "img": image_bgr is not None, "out": _out(est)})
+        if not self._hooked:
+            self._on_call("select_box", est, box_xywh_px=box_xywh_px, detections=detections, img=image_bgr is not None)
         return est
 
     def predict(self, t_s: float, gyro_frd_radps: np.ndarray | None) -> TargetEstimate:
         est = self.inner.predict(t_s, gyro_frd_radps)
-        g = None if gyro_frd_radps is None else [float(v) for v in np.asarray(gyro_frd_radps).reshape(-1)]
-        self._rec({"k": "trk", "op": "predict", "t": float(t_s), "gyro": g, "out": _out(est)})
+        if not self._hooked:
+            self._on_call("predict", est, t_s=t_s, gyro_frd_radps=gyro_frd_radps)
         return est
 
     def update(self, detections: Detections, image_bgr=None) -> TargetEstimate:
         est = self.inner.update(detections, **self._kw(image_bgr))
-        self._rec({"k": "trk", "op": "update", "seq": int(detections.frame_seq), "t": detections.t_s,
-                   "img": image_bgr is not None, "out": _out(est)})
+        if not self._hooked:
+            self._on_call("update", est, detections=detections, img=image_bgr is not None)
         return est
 
     def mask_box(self) -> np.ndarray | None:
@@ -80,4 +107,5 @@ class RecordingTracker:
 
     def release(self) -> None:
         self.inner.release()
-        self._rec({"k": "trk", "op": "release"})
+        if not self._hooked:
+            self._on_call("release", None)

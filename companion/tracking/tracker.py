@@ -72,6 +72,10 @@ class Tracker:
             refiner = build_template_layer(cfg)
         self.refiner = refiner
         self._lock = threading.Lock()  # the filter state: held for sub-ms sections only
+        # Called under the state lock at the instant each call takes effect, as
+        # ``call_hook(op, estimate, **args)``: a recorder sees the calls in the order in which they
+        # changed the state (predict may run during an update's unlocked pixel phase).
+        self.call_hook = None
         self._pix_lock = threading.Lock()  # the template layer's pixel work; order: _pix_lock -> _lock
         self._gen = 0  # bumped by every reset: an update that straddles a select/release is dropped
         self._gyro_seen = False  # any finite gyro sample yet (platform property: kept across targets)
@@ -164,6 +168,7 @@ class Tracker:
         with self._pix_lock:
             with self._lock:
                 est, box, gen = self._select_point(detections, x_px, y_px)
+                self._hook("select_point", est, detections=detections, x_px=x_px, y_px=y_px, img=image_bgr is not None)
             self._start_refiner(image_bgr, box, gen)
             return est
 
@@ -189,6 +194,7 @@ class Tracker:
         with self._pix_lock:
             with self._lock:
                 est, box, gen = self._select_box(box_xywh_px, detections)
+                self._hook("select_box", est, box_xywh_px=box_xywh_px, detections=detections, img=image_bgr is not None)
             self._start_refiner(image_bgr, box, gen)
             return est
 
@@ -212,16 +218,21 @@ class Tracker:
                     feat = detections.target_feature
         return self._start(box, t, feat, seq), box, self._gen
 
+    def _hook(self, op: str, est: TargetEstimate, **args) -> None:
+        if self.call_hook is not None:
+            self.call_hook(op, est, **args)
+
     def predict(self, t_s: float, gyro_frd_radps: np.ndarray | None) -> TargetEstimate:
         with self._lock:
-            if self.state == TrackState.IDLE:
-                return self._estimate(t_s)
-            if gyro_frd_radps is not None:
-                g = np.asarray(gyro_frd_radps, dtype=float).reshape(-1)
-                self._gyro = g.copy() if g.size == 3 and np.all(np.isfinite(g)) else None
-                self._gyro_seen = self._gyro_seen or self._gyro is not None
-            self._advance(float(t_s), self._gyro if gyro_frd_radps is not None else None)
-            return self._estimate(t_s)
+            if self.state != TrackState.IDLE:
+                if gyro_frd_radps is not None:
+                    g = np.asarray(gyro_frd_radps, dtype=float).reshape(-1)
+                    self._gyro = g.copy() if g.size == 3 and np.all(np.isfinite(g)) else None
+                    self._gyro_seen = self._gyro_seen or self._gyro is not None
+                self._advance(float(t_s), self._gyro if gyro_frd_radps is not None else None)
+            est = self._estimate(t_s)
+            self._hook("predict", est, t_s=t_s, gyro_frd_radps=gyro_frd_radps)
+            return est
 
     def mask_box(self) -> np.ndarray | None:
         with self._lock:
@@ -232,6 +243,8 @@ class Tracker:
     def release(self) -> None:
         with self._lock:
             self._reset()
+            if self.call_hook is not None:
+                self.call_hook("release", None)
 
     def update(self, detections: Detections, image_bgr=None) -> TargetEstimate:
         """Associate one frame's detections; ``image_bgr`` feeds the optional template layer.
@@ -242,7 +255,9 @@ class Tracker:
             t = float(detections.t_s)
             with self._lock:  # phase 1: snapshot
                 if self.state == TrackState.IDLE:
-                    return self._estimate(t)
+                    est = self._estimate(t)
+                    self._hook("update", est, detections=detections, img=image_bgr is not None)
+                    return est
                 self._advance(t, self._gyro)
                 use_tmpl = self.refiner is not None and image_bgr is not None and self.refiner.ready
                 prior = None
@@ -265,10 +280,12 @@ class Tracker:
                 tmpl_box, tmpl_conf = self.refiner.locate(image_bgr, prior)
             with self._lock:  # phase 3: association + EKF update, atomic
                 if gen != self._gen or self.state == TrackState.IDLE:
-                    return self._estimate(t)  # released / re-selected meanwhile: drop this frame
-                est, learn_box = self._commit(detections, t, tmpl_box, tmpl_conf, use_tmpl)
-                if learn_box is not None:  # learnt at the start of the next update (or never, on a reset)
-                    self._pending_learn = (gen, image_bgr, learn_box)
+                    est = self._estimate(t)  # released / re-selected meanwhile: drop this frame
+                else:
+                    est, learn_box = self._commit(detections, t, tmpl_box, tmpl_conf, use_tmpl)
+                    if learn_box is not None:  # learnt at the start of the next update (or never, on a reset)
+                        self._pending_learn = (gen, image_bgr, learn_box)
+                self._hook("update", est, detections=detections, img=image_bgr is not None)
             return est
 
     def _commit(self, detections: Detections, t: float, tmpl_box, tmpl_conf: float, use_tmpl: bool):
