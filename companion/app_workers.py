@@ -174,3 +174,9 @@ class AppWorkers:
             if est is not None:
                 self._estimate = est
                 self._notify("on_estimate", est)
+                if est.state in (TrackState.COASTING, TrackState.LOST):
+                    # re-detection: the next frame's proposals search the whole frame, not only
+                    # around the (possibly wrong) prediction
+                    ask = getattr(getattr(per, "detector", None), "request_full_search", None)
+                    if ask is not None:
+                        ask()
