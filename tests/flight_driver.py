@@ -22,6 +22,7 @@ from companion.config import load_profile
 from companion.frames import PinholeCamera
 from companion.messages import AttitudeThrust, Frame, ImuSample
 from companion.operator.recorder import Recorder
+from companion.operator.tap import RecordingTracker
 from companion.perception import build_perception
 from companion.tracking import Tracker
 
@@ -44,6 +45,7 @@ def main() -> int:
     ap.add_argument("--graceful", action="store_true")
     ap.add_argument("--backend", default="oracle")
     ap.add_argument("--image-format", default="png")
+    ap.add_argument("--no-tap", dest="tap", action="store_false", help="record observer events only (replay's 'events' mode)")
     a = ap.parse_args()
     prof = load_profile("indoor").with_overrides({
         "perception.backend": a.backend, "perception.oracle_noise_px": 1.5,
@@ -57,6 +59,8 @@ def main() -> int:
         signal.signal(signal.SIGTERM, on_term)
     perception = build_perception(prof)
     tracker = Tracker(prof.tracker, PinholeCamera.from_config(prof.camera))
+    if a.tap:  # as attach_operator does in the app: every tracker call recorded, replayed one for one
+        tracker = RecordingTracker(tracker, rec)
     bg = np.random.default_rng(7).integers(0, 120, (H, W, 3), dtype=np.uint8)
     t0 = time.monotonic()
     rec.on_state("connecting", "waiting_for_target", "driver start", t0)
