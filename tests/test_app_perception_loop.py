@@ -41,11 +41,12 @@ def _frames(folder: Path, n: int) -> tuple[float, float]:
 async def test_setpoint_stream_keeps_rate_while_the_detector_runs_on_every_frame(tmp_path):
     cam = tmp_path / "cam"
     cam.mkdir()
-    # 241 frames at 30 Hz = 8 s of video: enough for the 6 s window after OFFBOARD engages
+    # 241 frames at 20 Hz = 12 s of video (its end is a camera loss): start-up, the pre-OFFBOARD
+    # stream and the 4 s window end well before it
     cx, cy = _frames(cam, 241)
     port = free_udp_port()
     prof = load_profile("indoor").with_overrides({
-        "link.connect_url": f"udpin://127.0.0.1:{port}", "camera.rate_hz": 30.0,
+        "link.connect_url": f"udpin://127.0.0.1:{port}", "camera.rate_hz": 20.0,
         "safety.pre_offboard_stream_s": 1.2,
     })
     app = build_app(prof, camera_source=str(cam), handle_signals=False)
