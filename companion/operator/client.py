@@ -1,17 +1,18 @@
 """A small client of the operator JSON API (server.py), for `companion prompt` / `companion release`.
 
-It talks only to the running app's own server (127.0.0.1:8765 by default, or the URL given), with
-the standard library.  Answers are ``(http_status, json_body)``; a server that cannot be reached
+It talks only to the running app's own server (127.0.0.1:8765 by default, or the http:// URL
+given), through ``http.client`` directly: no proxy settings from the environment apply, and nothing
+else is ever fetched.  Answers are ``(http_status, json_body)``; a server that cannot be reached
 raises :class:`ClientError`.
 """
 
 from __future__ import annotations
 
+import http.client
 import json
 import os
-import urllib.error
-import urllib.request
 from typing import Any
+from urllib.parse import urlsplit
 
 DEFAULT_URL = "http://127.0.0.1:8765"
 
@@ -40,14 +41,20 @@ def call(base: str, path: str, body: Any | None = None, token: str = "", timeout
     if body is not None:
         data = json.dumps(body).encode()
         headers["Content-Type"] = "application/json"
-    req = urllib.request.Request(base + path, data=data, headers=headers, method="POST" if body is not None else "GET")
+    u = urlsplit(base + path)
+    if u.scheme != "http" or not u.hostname:
+        raise ClientError(f"the app's API is plain http://HOST:PORT, not {base!r}")
+    conn = http.client.HTTPConnection(u.hostname, u.port or 80, timeout=timeout_s)
     try:
-        with urllib.request.urlopen(req, timeout=timeout_s) as r:
-            return r.status, json.loads(r.read() or b"{}")
-    except urllib.error.HTTPError as e:
+        conn.request("POST" if body is not None else "GET", u.path + (f"?{u.query}" if u.query else ""),
+                     body=data, headers=headers)
+        r = conn.getresponse()
+        raw = r.read()
         try:
-            return e.code, json.loads(e.read() or b"{}")
+            return r.status, json.loads(raw or b"{}")
         except ValueError:
-            return e.code, {"ok": False, "error": "http", "detail": str(e)}
-    except (urllib.error.URLError, OSError, ValueError) as e:
-        raise ClientError(f"cannot reach the app at {base}: {getattr(e, 'reason', e)}") from None
+            return r.status, {"ok": False, "error": "http", "detail": raw[:200].decode("utf-8", "replace")}
+    except OSError as e:
+        raise ClientError(f"cannot reach the app at {base}: {e}") from None
+    finally:
+        conn.close()
