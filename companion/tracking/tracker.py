@@ -258,7 +258,9 @@ class Tracker:
                     est = self._estimate(t)
                     self._hook("update", est, detections=detections, img=image_bgr is not None)
                     return est
-                self._advance(t, self._gyro)
+                # no _advance here: phase 1 only reads the state (the commit advances it), so the
+                # state changes exactly where the call hook records them and a replay re-issuing the
+                # recorded calls integrates the filter over the same steps
                 use_tmpl = self.refiner is not None and image_bgr is not None and self.refiner.ready
                 prior = None
                 if use_tmpl:
