@@ -27,6 +27,7 @@ import torch.nn.functional as F
 
 from companion.messages import Detections, Frame
 from companion.perception.errors import PerceptionError
+from companion.perception.errors import PerceptionError
 
 STRIDES = (4, 8, 16, 32)
 
@@ -205,3 +206,15 @@ class DetectorPerception:
             masks=masks,
             latency_s=time.perf_counter() - t0,
         )
+
+
+def torch_device(device: str) -> torch.device:
+    """The profile's ``perception.device`` as a torch device; a clear PerceptionError at start-up
+    for a malformed name or CUDA asked for where there is none."""
+    try:
+        dev = torch.device(device)
+    except RuntimeError as e:
+        raise PerceptionError(f"device {device!r}: {e}") from e
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise PerceptionError(f"device {device!r} asked for but CUDA is not available")
+    return dev

@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 import torch
 
-from companion.perception.base import FeatureMaps, RawDetections
+from companion.perception.base import FeatureMaps, RawDetections, torch_device
 from companion.perception.effnet_lite import fold_batchnorm, load_efficientnet_lite0
 from companion.perception.errors import PerceptionError
 from companion.perception.proposals import ProposalGenerator
@@ -53,12 +53,7 @@ class EmbeddedDetector:
         self.feature_input_wh = (int(feature_input_wh[0]), int(feature_input_wh[1]))
         if min(self.feature_input_wh) < 32:
             raise PerceptionError(f"feature input {self.feature_input_wh} too small (>= 32 px per side)")
-        try:
-            self.device = torch.device(device)
-        except RuntimeError as e:
-            raise PerceptionError(f"device {device!r}: {e}") from e
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise PerceptionError(f"device {device!r} asked for but CUDA is not available")
+        self.device = torch_device(device)
         net = fold_batchnorm(load_efficientnet_lite0(weights_path))
         with torch.no_grad():  # BGR input: the stem's input channels reversed (exact; no per-frame flip)
             net._conv_stem.weight.data = net._conv_stem.weight.data.flip(1).contiguous()

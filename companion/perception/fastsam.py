@@ -15,7 +15,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from companion.perception.base import FeatureMaps, RawDetections
+from companion.perception.base import FeatureMaps, RawDetections, torch_device
 from companion.perception.checkpoint import infer_size, load_state_dict
 from companion.perception.decode import PAD_VALUE, decode, letterbox, masks_from_protos, to_image_xywh
 from companion.perception.errors import PerceptionError
@@ -60,12 +60,7 @@ class FastSamDetector:
                  score_threshold: float = 0.25, iou_threshold: float = 0.7, max_detections: int = 300,
                  masks: bool = True):
         self.input_wh = check_input_wh(input_wh)
-        try:
-            self.device = torch.device(device)
-        except RuntimeError as e:
-            raise PerceptionError(f"device {device!r}: {e}") from e
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise PerceptionError(f"device {device!r} asked for but CUDA is not available")
+        self.device = torch_device(device)
         self.net = net.eval().to(self.device)
         self.half = self.device.type == "cuda"
         if self.half:
