@@ -31,7 +31,9 @@ def test_csrt_matches_readme_baselines(tmp_path):
         got = m["sequences"][seq]["csrt"]
         assert abs(got["success_auc"] - row["success_auc"]) <= 0.02, seq
         assert abs(got["precision_20px"] - row["precision_20px"]) <= 0.02, seq
-    assert abs(m["mean"]["csrt"]["success_auc"] - 0.524) <= 0.02
+    # the mean follows whatever sequences the shared set holds (baselines.jsonl), not a fixed number
+    want_mean = sum(r["success_auc"] for r in base.values()) / len(base)
+    assert abs(m["mean"]["csrt"]["success_auc"] - want_mean) <= 0.02
     for f in ("summary.md", "success.png", "precision.png"):
         assert (tmp_path / f).stat().st_size > 0
 
