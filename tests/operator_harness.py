@@ -55,6 +55,15 @@ class Flight:
         self.control_port = 0
 
     def __enter__(self) -> "Flight":
+        # A failure while starting (a timeout under load, a dead peer) must not leak the two processes:
+        # __exit__ does not run when __enter__ raises, and a leaked peer keeps rendering at high priority.
+        try:
+            return self._start()
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+
+    def _start(self) -> "Flight":
         udp, fport = free_port(socket.SOCK_DGRAM), free_port()
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.peer_log = open(self.tmp / "peer.log", "w")
