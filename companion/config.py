@@ -268,13 +268,17 @@ class RecordConfig(_Section):
 
 
 class SimConfig(_Section):
-    """Simulator noise and rates (used by `companion sim` and the mock PX4 peer)."""
+    """Simulator noise, rates and latency (used by `companion sim` and the mock PX4 peer)."""
 
     gyro_noise_radps: NonNeg = 0.003
     accel_noise_mps2: NonNeg = 0.05
     attitude_noise_rad: NonNeg = 0.002
     physics_dt_s: Annotated[float, Field(gt=0.0, le=0.02)] = 0.005
-    camera_rate_hz: Annotated[float, Field(gt=0.0, le=240.0)] = 30.0  # renderer rate (may be < camera.rate_hz)
+    camera_rate_hz: Annotated[float, Field(gt=0.0, le=240.0)] = 30.0  # real-time renderer rate (may be < camera.rate_hz)
+    # Lockstep: detections reach the tracker this long after the frame (None: one camera period).
+    perception_latency_s: NonNeg | None = None
+    # Lockstep --latency measured: the drone's computer is this many times faster than this host.
+    compute_speedup: Pos = 1.0
     camera_mount_pitch_deg: Annotated[float, Field(ge=-90.0, le=90.0)] = 0.0
     offboard_loss_timeout_s: NonNeg = 1.0  # PX4 COM_OF_LOSS_T
     offboard_loss_action: Literal["position", "altitude", "hold", "land"] = "hold"

@@ -1,7 +1,8 @@
 """Typed messages passed between the stages of the pipeline.
 
-Every message is a small frozen dataclass.  Times are seconds on the monotonic clock
-(``time.monotonic()``, shared by every process on one machine), named ``t_s``.
+Every message is a small frozen dataclass.  Times are seconds on the app's clock
+(:mod:`companion.clock`: ``time.monotonic()`` in production, shared by every process on one
+machine; simulated seconds in the lockstep simulator), named ``t_s``.
 Frames and units are in the field names:
 
 * ``_px``     image pixels, origin at the top-left corner, u to the right, v down;
@@ -142,3 +143,14 @@ class AttitudeThrust:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "q_frd_to_ned", _readonly(np.asarray(self.q_frd_to_ned, dtype=float)))
+
+
+@dataclass(frozen=True, slots=True)
+class LinkStatus:
+    """What the autopilot link says at one instant (the flight core's view of PX4)."""
+
+    connected: bool  # heartbeats arrive
+    telemetry_problem: str | None  # None when attitude and rates are fresh, else why not
+    flight_mode: str  # PX4's mode as reported ("OFFBOARD", "HOLD", "POSCTL", ..., "UNKNOWN")
+    mode_changed_t_s: float  # when the reported mode last changed (-inf: never seen)
+    armed: bool

@@ -1,6 +1,6 @@
 """A simulated flight with the operator side attached, for the live-view and recording tests.
 
-Two processes, like `companion sim`: the simulator peer (``python -m companion.sim.peer``: mock PX4
+Two processes, like `companion sim`: the simulator peer (``python -m companion.sim.drivers.peer``: mock PX4
 over MAVLink/UDP + rotorpy + scenario camera on a TCP frame port) and the product itself,
 ``companion run --connect udpin://... --camera sim://... [--record DIR]`` (pipeline.build_app +
 attach_operator).  ``Flight`` starts both, waits for the operator server, talks to the mock's
@@ -67,7 +67,7 @@ class Flight:
         udp, fport = free_port(socket.SOCK_DGRAM), free_port()
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.peer_log = open(self.tmp / "peer.log", "w")
-        peer = subprocess.Popen([sys.executable, "-m", "companion.sim.peer", "--scenario", self.scenario, "--seed", "0",
+        peer = subprocess.Popen([sys.executable, "-m", "companion.sim.drivers.peer", "--scenario", self.scenario, "--seed", "0",
                                  "--profile", str(self.profile), "--mavlink", f"udpout:127.0.0.1:{udp}",
                                  "--frame-port", str(fport), "--camera-rate", "15",
                                  "--log", str(self.tmp / "px4.jsonl"), "--truth-log", str(self.tmp / "truth.jsonl")],

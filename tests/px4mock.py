@@ -57,7 +57,7 @@ def free_udp_port() -> int:
 class MockPx4Process:
     def __init__(self, mavsdk_port: int, log_path: Path, *extra: str):
         self.log_path = Path(log_path)
-        cmd = [sys.executable, "-m", "companion.sim.mock_px4", "--mavlink", f"udpout:127.0.0.1:{mavsdk_port}",
+        cmd = [sys.executable, "-m", "companion.sim.px4", "--mavlink", f"udpout:127.0.0.1:{mavsdk_port}",
                "--log", str(self.log_path), "--control-port", "0", *extra]
         env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO,

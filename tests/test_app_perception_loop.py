@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from companion.config import load_profile
+from companion.io.camera import open_camera
 from companion.io.prompt import PointPrompt
 from companion.pipeline import build_app
 from px4mock import MockPx4Process, deployed_priority, free_udp_port
@@ -49,7 +50,7 @@ async def test_setpoint_stream_keeps_rate_while_the_detector_runs_on_every_frame
         "link.connect_url": f"udpin://127.0.0.1:{port}", "camera.rate_hz": 20.0,
         "safety.pre_offboard_stream_s": 1.2,
     })
-    app = build_app(prof, camera_source=str(cam), handle_signals=False)
+    app = build_app(prof, camera=open_camera(str(cam), prof.camera), handle_signals=False)
     log = tmp_path / "mock.jsonl"
     with deployed_priority():
         task = asyncio.ensure_future(app.run())

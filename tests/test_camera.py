@@ -100,7 +100,6 @@ def test_bad_sources_are_clear_errors(tmp_path):
     bad = tmp_path / "bad.mp4"
     bad.write_bytes(b"nope")
     for src, words in ((str(tmp_path / "missing.mp4"), "not a device"), (str(tmp_path / "empty"), "no images"),
-                       ("sim", "sim://HOST:PORT"), ("sim://nohost", "sim://HOST:PORT"),
                        ("/dev/video99", "no such device"), (str(bad), "not a video")):
         with pytest.raises(CameraError, match=None) as e:
             open_camera(src, cfg())

@@ -82,10 +82,9 @@ def test_elevation_keeps_a_constant_height_above_the_target():
 
 
 def test_sim_gives_the_app_the_simulated_camera():
-    from companion.sim.peer import camera_from_profile
-    from companion.sim.runner import sim_profile
+    from companion.sim.drivers.common import camera_from_profile, sim_profile
     base = IND.with_overrides({"camera.mount_pitch_deg": 0.0, "sim.camera_mount_pitch_deg": -12.0})
-    prof = sim_profile(base, mav_port=1, frame_port=2, perception="oracle", width=None, height=None)
+    prof = sim_profile(base, perception="oracle", width=None, height=None)
     assert prof.camera.mount_pitch_deg == -12.0
     app_cam = PinholeCamera.from_config(prof.camera)
     assert np.allclose(app_cam.R_cam_to_frd, camera_from_profile(prof).R_cam_to_frd)

@@ -21,7 +21,7 @@ import pytest
 from companion.config import load_profile
 from companion.messages import Frame
 from companion.operator.recorder import Recorder, RecorderError
-from companion.operator.replay import ReplayError, load_recording, replay_recording, run_replay, score
+from companion.eval.replay import ReplayError, load_recording, replay_recording, run_replay, score
 
 DRIVER = Path(__file__).with_name("flight_driver.py")
 

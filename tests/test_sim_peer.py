@@ -2,6 +2,8 @@
 scenario's target detected and reported through the mock's control channel (never hidden)."""
 
 import json
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -12,8 +14,8 @@ import pytest
 pytest.importorskip("rotorpy")
 pytest.importorskip("pymavlink")
 
-from companion.sim import scenarios  # noqa: E402
-from companion.sim.frame_link import SimCameraClient  # noqa: E402
+from companion.sim.world import scenarios  # noqa: E402
+from companion.sim.render.frame_link import SimCameraClient  # noqa: E402
 
 
 def _free(kind):
@@ -26,7 +28,7 @@ def _free(kind):
 
 def _peer(tmp_path, *extra):
     fp, mp = _free(socket.SOCK_STREAM), _free(socket.SOCK_DGRAM)
-    cmd = [sys.executable, "-m", "companion.sim.peer", "--scenario", "corridor", "--seed", "0", "--profile", "indoor",
+    cmd = [sys.executable, "-m", "companion.sim.drivers.peer", "--scenario", "corridor", "--seed", "0", "--profile", "indoor",
            "--mavlink", f"udpout:127.0.0.1:{mp}", "--frame-port", str(fp), "--truth-log", str(tmp_path / "truth.jsonl"),
            "--camera-rate", "10", *extra]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -90,3 +92,53 @@ def test_flying_into_the_target_is_a_reported_crash(tmp_path):
         assert any(r.get("collision") == "bin" for r in rows if r.get("kind") == "truth")
     finally:
         _stop(proc)
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.append(int(d))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and prctl are Linux's")
+def test_the_peer_and_its_renderer_die_with_a_killed_parent(tmp_path):
+    """``companion sim --clock realtime`` starts the peer with ``--parent-pid``: a ``kill -9`` of the
+    parent (here a small stand-in that starts the peer the same way) ends the peer and its render
+    process within seconds, instead of leaving them spinning."""
+    fp, mp = _free(socket.SOCK_STREAM), _free(socket.SOCK_DGRAM)
+    peer_cmd = [sys.executable, "-m", "companion.sim.drivers.peer", "--scenario", "corridor", "--seed", "0",
+                "--profile", "indoor", "--mavlink", f"udpout:127.0.0.1:{mp}", "--frame-port", str(fp),
+                "--camera-rate", "5"]
+    parent_src = ("import os, subprocess, sys, time\n"
+                  f"p = subprocess.Popen({peer_cmd!r} + ['--parent-pid', str(os.getpid())], stdout=subprocess.PIPE, text=True)\n"
+                  "print(p.pid, flush=True); print(p.stdout.readline(), end='', flush=True)\n"
+                  "time.sleep(600)\n")
+    parent = subprocess.Popen([sys.executable, "-c", parent_src], stdout=subprocess.PIPE, text=True)
+    peer_pid = int(parent.stdout.readline())
+    assert json.loads(parent.stdout.readline())["ready"]  # the peer is up (its renderer started before)
+    tree = [peer_pid] + _children(peer_pid)
+    assert len(tree) >= 2, tree  # the peer and its render process
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait(5)
+    deadline = time.monotonic() + 15
+    while any(_alive(p) for p in tree) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [p for p in tree if _alive(p)]
+    for p in left:  # never leave them behind, even when the test fails
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"still running after the parent's kill -9: {left}"

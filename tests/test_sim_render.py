@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from companion.frames import PinholeCamera
-from companion.sim import scenarios
-from companion.sim.frame_link import FrameServer, SimCameraClient
+from companion.sim.world import scenarios
+from companion.sim.render.frame_link import FrameServer, SimCameraClient
 from companion.sim.render import Renderer
 
 

@@ -1,4 +1,4 @@
-"""The rotorpy vehicle under the emulated PX4 attitude loop: step response, hover, ground, frames."""
+"""The rotorpy vehicle under the PX4 emulation's attitude loop: step response, hover, ground, frames."""
 
 import math
 
@@ -8,9 +8,15 @@ import pytest
 pytest.importorskip("rotorpy")
 
 from companion.frames import euler_zyx_from_quat, quat_from_euler_zyx  # noqa: E402
-from companion.sim.rotorpy_vehicle import RotorpyVehicle, make, px4_rate_setpoint  # noqa: E402
+from companion.sim.px4.attitude import px4_rate_setpoint  # noqa: E402
+from companion.sim.vehicle.rotorpy_body import RotorpyVehicle, make  # noqa: E402
 
 DT = 0.005
+
+
+def att_step(v, q_sp, thrust):
+    """One physics step with PX4's attitude controller closing the loop (what the emulation does)."""
+    return v.step(DT, px4_rate_setpoint(v.state().q_frd_to_ned, q_sp), thrust)
 
 
 def _roll_step_response(axis: str, step_deg: float = 10.0, n: int = 120):
@@ -19,7 +25,7 @@ def _roll_step_response(axis: str, step_deg: float = 10.0, n: int = 120):
     q_sp = quat_from_euler_zyx(a, 0, 0) if axis == "roll" else quat_from_euler_zyx(0, a, 0)
     out = []
     for _ in range(n):
-        s = v.step(DT, q_sp, v.hover_thrust_01)
+        s = att_step(v, q_sp, v.hover_thrust_01)
         r, p, _y = euler_zyx_from_quat(s.q_frd_to_ned)
         out.append(math.degrees(r if axis == "roll" else p))
     return np.array(out)
@@ -57,7 +63,7 @@ def test_hover_at_the_profiles_hover_thrust_holds_altitude(name):
     v = make({"position_ned_m": [0, 0, -1.7], "physics_dt_s": DT, "profile": prof})
     assert v.hover_thrust_01 == hover and v.mass_kg == prof.controller.mass_kg
     level = np.array([1.0, 0, 0, 0])
-    zs = [v.step(DT, level, hover).position_ned_m[2] for _ in range(int(5.0 / DT))]
+    zs = [att_step(v, level, hover).position_ned_m[2] for _ in range(int(5.0 / DT))]
     assert max(abs(z + 1.7) for z in zs) < 0.2
     s = v.state()
     assert s.specific_force_frd_mps2[2] == pytest.approx(-9.81, abs=0.05)
@@ -67,10 +73,10 @@ def test_hover_at_the_profiles_hover_thrust_holds_altitude(name):
 def test_roll_right_accelerates_east_and_body_rates_are_frd():
     v = RotorpyVehicle()
     q_sp = quat_from_euler_zyx(math.radians(10), 0, 0)
-    s = v.step(DT, q_sp, 0.5)
+    s = att_step(v, q_sp, 0.5)
     assert s.omega_frd_radps[0] > 0  # rolling right = positive p in FRD
     for _ in range(200):
-        s = v.step(DT, q_sp, 0.5)
+        s = att_step(v, q_sp, 0.5)
     assert s.velocity_ned_mps[1] > 0.5  # east
     assert s.position_ned_m[2] > -1.7  # lost altitude (tilted at hover thrust): NED z grows
 
@@ -80,11 +86,11 @@ def test_falling_into_the_ground_is_a_crash_and_stays_one():
     level = np.array([1.0, 0, 0, 0])
     s = None
     for _ in range(400):
-        s = v.step(DT, level, 0.0)
+        s = att_step(v, level, 0.0)
     assert s.crashed and s.on_ground
     assert s.position_ned_m[2] == pytest.approx(0.0, abs=1e-6)
     for _ in range(100):
-        s = v.step(DT, level, 0.9)  # full thrust does not lift a wreck
+        s = att_step(v, level, 0.9)  # full thrust does not lift a wreck
     assert s.crashed and s.position_ned_m[2] == pytest.approx(0.0, abs=1e-6)
 
 
@@ -92,7 +98,7 @@ def test_gentle_landing_is_not_a_crash():
     v = RotorpyVehicle(position_ned_m=(0, 0, -0.3))
     level = np.array([1.0, 0, 0, 0])
     for _ in range(600):
-        s = v.step(DT, level, 0.45)
+        s = att_step(v, level, 0.45)
     assert s.on_ground and not s.crashed
 
 
@@ -107,12 +113,12 @@ def test_a_wreck_falls_to_the_ground():
     v = RotorpyVehicle(position_ned_m=(0, 0, -2.0))
     v.crash("collided with wall")
     for _ in range(200):  # 1 s: a 2 m fall takes 0.64 s
-        s = v.step(DT, np.array([1.0, 0, 0, 0]), 0.9)
+        s = att_step(v, np.array([1.0, 0, 0, 0]), 0.9)
     assert s.crashed and s.on_ground and s.position_ned_m[2] == pytest.approx(0.0, abs=1e-9)
 
 
 def test_state_flags_are_plain_bools():
     v = RotorpyVehicle(position_ned_m=(0, 0, -0.5))
     v.crash("test")
-    s = v.step(DT, np.array([1.0, 0, 0, 0]), 0.0)
+    s = att_step(v, np.array([1.0, 0, 0, 0]), 0.0)
     assert type(s.crashed) is bool and type(s.on_ground) is bool

@@ -42,7 +42,7 @@ def free_udp_port() -> int:
 
 def start_mock(port: int, log: Path) -> tuple[subprocess.Popen, int]:
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.Popen([sys.executable, "-m", "companion.sim.mock_px4", "--mavlink", f"udpout:127.0.0.1:{port}",
+    p = subprocess.Popen([sys.executable, "-m", "companion.sim.px4", "--mavlink", f"udpout:127.0.0.1:{port}",
                           "--log", str(log)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
     r, _, _ = select.select([p.stdout], [], [], 20.0)
     line = p.stdout.readline() if r else ""

@@ -18,7 +18,7 @@ import numpy as np
 
 def bench_render(name: str, W: int, H: int, n: int) -> float:
     from companion.frames import PinholeCamera, quat_from_euler_zyx, quat_to_rot
-    from companion.sim import scenarios
+    from companion.sim.world import scenarios
     from companion.sim.render import Renderer
 
     s = W / 960.0
@@ -37,18 +37,18 @@ def bench_render(name: str, W: int, H: int, n: int) -> float:
 
 
 def bench_physics(n: int = 2000) -> float:
-    from companion.sim.rotorpy_vehicle import RotorpyVehicle
+    from companion.sim.vehicle.rotorpy_body import RotorpyVehicle
 
     v = RotorpyVehicle()
-    q = np.array([1.0, 0.0, 0.0, 0.0])
+    rate = np.zeros(3)
     t0 = time.perf_counter()
     for _ in range(n):
-        v.step(0.005, q, 0.5)
+        v.step(0.005, rate, 0.5)
     return n / (time.perf_counter() - t0)
 
 
 def main() -> None:
-    from companion.sim.scenarios import SCENARIOS
+    from companion.sim.world.scenarios import SCENARIOS
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=60)

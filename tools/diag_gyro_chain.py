@@ -67,7 +67,7 @@ class ConstantRateVehicle:
                             q_frd_to_ned=self.q.copy(), omega_frd_radps=self.omega.copy(),
                             specific_force_frd_mps2=R.T @ np.array([0.0, 0.0, -9.81]))
 
-    def step(self, dt_s, q_sp_frd_to_ned, thrust_01) -> VehicleState:
+    def step(self, dt_s, rate_sp_frd_radps, thrust_01) -> VehicleState:
         a = float(np.linalg.norm(self.omega)) * dt_s
         if a > 0:
             ax = self.omega / np.linalg.norm(self.omega)
@@ -85,13 +85,14 @@ def make_constant_rate(options: dict) -> ConstantRateVehicle:
 # --------------------------------------------------------------------------- A: vehicle
 def vehicle_rates_vs_attitude(pitch_deg: float = -6.5, steps: int = 40, dt: float = 0.005):
     """(omega_frd, finite-difference FRD rate) pairs while the rotorpy vehicle pitches to ``pitch_deg``."""
-    from companion.sim.rotorpy_vehicle import RotorpyVehicle
+    from companion.sim.px4.attitude import px4_rate_setpoint
+    from companion.sim.vehicle.rotorpy_body import RotorpyVehicle
 
     v = RotorpyVehicle(position_ned_m=(0.0, 0.0, -1.5))
     q_sp = quat_from_euler_zyx(0.0, math.radians(pitch_deg), 0.0)
     prev, out = v.state(), []
     for _ in range(steps):
-        s = v.step(dt, q_sp, v.hover_thrust_01)
+        s = v.step(dt, px4_rate_setpoint(v.state().q_frd_to_ned, q_sp), v.hover_thrust_01)
         dq = quat_mul(quat_conj(prev.q_frd_to_ned), s.q_frd_to_ned)
         out.append((s.omega_frd_radps.copy(), 2.0 * dq[1:] / dt))
         prev = s
@@ -151,7 +152,7 @@ def read_link_rates(rate_frd, seconds: float = 1.5, timeout_s: float = 30.0):
     from companion.io.autopilot import AutopilotLink
 
     port = free_udp_port()
-    cmd = [sys.executable, "-m", "companion.sim.mock_px4", "--mavlink", f"udpout:127.0.0.1:{port}",
+    cmd = [sys.executable, "-m", "companion.sim.px4", "--mavlink", f"udpout:127.0.0.1:{port}",
            "--vehicle", "tools.diag_gyro_chain:make_constant_rate", "--vehicle-opt", f"rate_frd={json.dumps(list(rate_frd))}"]
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -207,7 +208,7 @@ def check_link() -> bool:
 def run_closed_loop(out: Path, duration_s: float = 8.0) -> dict:
     """``companion sim`` (corridor, oracle, no video) recording the app's ImuSamples and the time each
     frame's detections reach the app (the runner's observer, wrapped here: a diagnostic only)."""
-    from companion.sim import runner
+    from companion.sim.drivers import realtime as runner
 
     imu_rows, det_rows = [], []
     base = runner._Observer

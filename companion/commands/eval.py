@@ -108,36 +108,6 @@ def build_specs(trackers: list[str], ablation: bool, cap: bool, base_weights=Non
     return specs
 
 
-def _fmt(v):
-    return f"{v:.3f}" if isinstance(v, float) else str(v)
-
-
-def write_summary(path: Path, summary: dict, notes: list[str]) -> None:
-    mean = summary["mean"]
-    seqs = summary["sequences"]
-    cols = ("success_auc", "precision_20px", "mean_iou", "overlap", "tracked", "fps")
-    lines = ["# companion eval", "", *[f"- {n}" for n in notes], "", "## Mean over sequences", "",
-             "| tracker | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
-    for t, m in sorted(mean.items(), key=lambda kv: -kv[1]["success_auc"]):
-        lines.append(f"| {t} | " + " | ".join(_fmt(m[c]) for c in cols) + " |")
-    trackers = list(mean)
-    lines += ["", "## Success AUC / P@20 per sequence", "", "| sequence | " + " | ".join(trackers) + " |",
-              "|---" * (len(trackers) + 1) + "|"]
-    for s, per in seqs.items():
-        cells = [f"{per[t]['success_auc']:.3f} / {per[t]['precision_20px']:.3f}" if t in per else "-" for t in trackers]
-        lines.append(f"| {s} | " + " | ".join(cells) + " |")
-    abl = [t for t in trackers if t.startswith("companion(")]
-    if abl:
-        lines += ["", "## Ablation (Table II style: Tracked % / success AUC, mean over sequences)", "",
-                  "| (λ_IOU, λ_EKF, λ_MAP) | template | Tracked % | Overlap % | AUC | P@20 |", "|---|---|---|---|---|---|"]
-        for t in abl + [x for x in ("companion-template", "companion", "companion+cap") if x in mean]:
-            m = mean[t]
-            tmpl = "off" if t.startswith("companion(") or t == "companion-template" else "on (profile)"
-            lines.append(f"| {t} | {tmpl} | {100 * m['tracked']:.0f} | {100 * m['overlap']:.0f} | "
-                         f"{m['success_auc']:.3f} | {m['precision_20px']:.3f} |")
-    path.write_text("\n".join(lines) + "\n")
-
-
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -146,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
     from companion.eval.peers import OpenCvPeer, PeerUnavailable
     from companion.eval.plots import precision_plot, success_plot
     from companion.eval.runner import CompanionAdapter, run_tracker_on_sequence, summarise
+    from companion.eval.summary import write_summary
 
     try:
         base = load_profile(args.profile)

@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from companion.config import ProfileError, load_profile
-    from companion.operator.replay import ReplayError, run_replay
+    from companion.eval.replay import ReplayError, run_replay
 
     try:
         prof = load_profile(args.profile) if args.profile else None

@@ -22,6 +22,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+NO_CAMERA = ("none", "off", "")
+
+
+def open_camera_source(source: str, cfg):
+    """The CameraSource for ``--camera`` / ``camera.source`` (None for "none"); StartupError if not.
+    ``sim://HOST:PORT`` is the simulator's frame link, everything else :func:`companion.io.camera.open_camera`."""
+    from companion.io.camera import CameraError, open_camera
+    from companion.pipeline import StartupError
+
+    s = str(source).strip()
+    if s.lower() in NO_CAMERA:
+        return None
+    if s == "sim" or s.startswith("sim://"):
+        host, _, port = s[len("sim://"):].rpartition(":")
+        if not host or not port.isdigit():
+            raise StartupError(f"camera {s!r}: expected sim://HOST:PORT (companion sim sets it)")
+        from companion.sim.render.frame_link import SimCameraClient
+
+        return SimCameraClient(host, int(port), cfg)
+    try:
+        return open_camera(s, cfg)
+    except CameraError as e:
+        raise StartupError(f"camera {s!r}: {e}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     import asyncio
     import logging
@@ -42,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
     from companion.pipeline import StartupError, build_app
 
     try:
-        app = build_app(profile, camera_source=args.camera, prompt=args.prompt, connect_url=args.connect)
+        camera = open_camera_source(profile.camera.source if args.camera is None else args.camera, profile.camera)
+        app = build_app(profile, camera=camera, prompt=args.prompt, connect_url=args.connect)
     except StartupError as e:
         print(f"companion run: {e}", file=sys.stderr)
         return 2

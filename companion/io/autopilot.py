@@ -10,8 +10,8 @@ Promises
   small holders; no queue exists that could grow.  We subscribe on the synchronous plugins under
   the asyncio wrappers (``TelemetryAsync._plugin``) on purpose: the asyncio generators hand every
   sample to the loop through an unbounded queue and wake the loop each time (600 wake-ups/s at
-  200 Hz x 3 streams), which is both a backlog risk and jitter.  Sample times ``t_s`` are
-  ``time.monotonic()`` at arrival.
+  200 Hz x 3 streams), which is both a backlog risk and jitter.  Sample times ``t_s`` are the
+  app's clock (:mod:`companion.clock`, monotonic) at arrival.
 * :meth:`send_attitude` converts our ``q_frd_to_ned`` to the ZYX roll / pitch / yaw degrees that
   ``Attitude(roll_deg, pitch_deg, yaw_deg, thrust_value)`` takes and queues it with the
   synchronous plugin call (about 150 us, no thread-pool hop at 100 Hz).  It is thread-safe and
@@ -29,11 +29,11 @@ import asyncio
 import logging
 import math
 import threading
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from companion.clock import MONOTONIC
 from companion.config import LinkConfig
 from companion.frames import euler_zyx_from_quat
 from companion.messages import AttitudeThrust, ImuSample
@@ -50,15 +50,16 @@ class LinkError(Exception):
 class Latest:
     """Newest-sample holder written by MAVSDK's thread, read by the loop (attribute writes are atomic)."""
 
-    __slots__ = ("value", "t_s", "count")
+    __slots__ = ("value", "t_s", "count", "clock")
 
-    def __init__(self):
+    def __init__(self, clock=MONOTONIC):
         self.value = None
         self.t_s = -math.inf
         self.count = 0
+        self.clock = clock
 
     def set(self, value, _ud=None) -> None:
-        self.t_s = time.monotonic()
+        self.t_s = self.clock.now()
         self.value = value
         self.count += 1
 
@@ -99,18 +100,19 @@ def attitude_angles_deg(q_frd_to_ned: np.ndarray) -> tuple[float, float, float]:
 class AutopilotLink:
     """One PX4 through MAVSDK.  Create, ``await connect()``, use, ``close()``."""
 
-    def __init__(self, cfg: LinkConfig, connect_url: str | None = None):
+    def __init__(self, cfg: LinkConfig, connect_url: str | None = None, clock=None):
         self.cfg = cfg
         self.url = connect_url or cfg.connect_url
+        self.clock = clock = clock or MONOTONIC
         self._mavsdk = None
         self._system = None
         self._tel = self._off = self._act = None  # every plugin wrapper stays referenced
-        self.attitude_q = Latest()  # mavsdk Quaternion
-        self.rates = Latest()  # AngularVelocityBody
-        self.imu_raw = Latest()  # Imu (HIGHRES_IMU)
-        self.flight_mode_h = Latest()  # FlightMode (polled; t_s = when it last changed)
-        self.armed_h = Latest()  # bool (polled)
-        self.connected_h = Latest()  # bool (polled)
+        self.attitude_q = Latest(clock)  # mavsdk Quaternion
+        self.rates = Latest(clock)  # AngularVelocityBody
+        self.imu_raw = Latest(clock)  # Imu (HIGHRES_IMU)
+        self.flight_mode_h = Latest(clock)  # FlightMode (polled; t_s = when it last changed)
+        self.armed_h = Latest(clock)  # bool (polled)
+        self.connected_h = Latest(clock)  # bool (polled)
         self._cmd_lock = threading.Lock()
         self._commanding = False
         self._closed = False
@@ -213,7 +215,7 @@ class AutopilotLink:
         t = max(self.attitude_q.t_s, self.rates.t_s)
         accel = None
         raw = self.imu_raw.value
-        if raw is not None and now_fresh(self.imu_raw, self.cfg.telemetry_stale_s):
+        if raw is not None and self.imu_raw.age_s(self.clock.now()) <= self.cfg.telemetry_stale_s:
             a = raw.acceleration_frd
             accel = np.array([a.forward_m_s2, a.right_m_s2, a.down_m_s2], float)
             if self.imu_raw.t_s > t:  # the fresher gyro wins
@@ -232,7 +234,7 @@ class AutopilotLink:
     def enable_commanding(self) -> None:
         """Allow sends; the freshness clock starts now (the first send follows in the same tick)."""
         with self._cmd_lock:
-            self.last_sent_t_s = time.monotonic()
+            self.last_sent_t_s = self.clock.now()
             self._commanding = not self._closed
 
     def disable_commanding(self) -> None:
@@ -261,7 +263,7 @@ class AutopilotLink:
                 log.warning("set_attitude failed: %s", e)
                 return False
             self.sent += 1
-            self.last_sent_t_s = time.monotonic()
+            self.last_sent_t_s = self.clock.now()
         return True
 
     async def _await_result(self, start_async, ok_value, timeout_s: float):
@@ -335,6 +337,3 @@ class AutopilotLink:
             except Exception as e:
                 log.debug("mavsdk destroy: %s", e)
 
-
-def now_fresh(holder: Latest, stale_s: float) -> bool:
-    return holder.age_s(time.monotonic()) <= stale_s

@@ -6,13 +6,16 @@
 * ``gst:<pipeline>``: a GStreamer pipeline ending in ``appsink`` (OpenCV built with GStreamer);
 * a video file: decoded and played at ``cfg.rate_hz`` (its end = ``ended``);
 * a folder of images: sorted by file name, played at ``cfg.rate_hz``; its end is a camera loss
-  (``ended = True``);
-* ``sim://host:port``: the simulator's frame link (``companion.sim.frame_link.SimCameraClient``).
+  (``ended = True``).
+
+(The simulator's camera is its own :class:`~companion.protocols.CameraSource`:
+``companion run --camera sim://HOST:PORT`` opens it at the command line's level.)
 
 Capture runs in its own thread and keeps the NEWEST frame only: a frame overwritten before anyone
 took it counts in ``dropped``; an unreadable / corrupt image is skipped and counted in
 ``corrupt``; nothing here raises after ``start()``.  Frames are resized to the profile's size
-(its intrinsics are for that size).  ``Frame.t_s`` is ``time.monotonic()`` at capture.
+(its intrinsics are for that size).  ``Frame.t_s`` is the app's clock (:mod:`companion.clock`,
+monotonic) at capture; pacing sleeps on it.
 """
 
 from __future__ import annotations
@@ -20,11 +23,11 @@ from __future__ import annotations
 import logging
 import os
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
 
+from companion.clock import MONOTONIC
 from companion.messages import Frame
 
 log = logging.getLogger("companion.camera")
@@ -40,9 +43,10 @@ class ThreadedCamera:
 
     paced = False  # files / folders: pace at cfg.rate_hz; live devices pace themselves
 
-    def __init__(self, cfg, name: str):
+    def __init__(self, cfg, name: str, clock=None):
         self.cfg = cfg
         self.name = name
+        self.clock = clock or MONOTONIC
         self.ended = False
         self.dropped = 0
         self.corrupt = 0
@@ -97,7 +101,7 @@ class ThreadedCamera:
                          img.shape[0], *self._size)
                 self._warned_resize = True
             img = cv2.resize(img, self._size, interpolation=cv2.INTER_AREA)
-        frame = Frame(t_s=time.monotonic(), seq=self._seq, image_bgr=img)
+        frame = Frame(t_s=self.clock.now(), seq=self._seq, image_bgr=img)
         self._seq += 1
         self.captured += 1
         with self._lock:
@@ -107,7 +111,8 @@ class ThreadedCamera:
 
     def _run(self) -> None:
         period = 1.0 / float(self.cfg.rate_hz)
-        t_next = time.monotonic()
+        now = self.clock.now
+        t_next = now()
         bad_in_row = 0
         while not self._stop.is_set():
             try:
@@ -128,10 +133,10 @@ class ThreadedCamera:
                 continue
             bad_in_row = 0
             if self.paced:
-                d = t_next - time.monotonic()
+                d = t_next - now()
                 if d > 0 and self._stop.wait(d):
                     break
-                t_next = max(t_next + period, time.monotonic() - period)
+                t_next = max(t_next + period, now() - period)
             self._publish(img)
         self.ended = True
         log.info("camera %s ended (%d frames, %d dropped, %d corrupt)", self.name, self.captured, self.dropped,
@@ -190,14 +195,6 @@ class CaptureCamera(ThreadedCamera):
 def open_camera(source: str, cfg):
     """A started-on-demand CameraSource for ``source`` (see the module doc); CameraError if not."""
     s = str(source).strip()
-    if s.startswith("sim://"):
-        from companion.sim.frame_link import SimCameraClient
-
-        hostport = s[len("sim://"):]
-        host, _, port = hostport.rpartition(":")
-        if not host or not port.isdigit():
-            raise CameraError(f"{s!r}: expected sim://HOST:PORT")
-        return SimCameraClient(host, int(port), cfg)
     import cv2
 
     if s.startswith("gst:"):
@@ -226,6 +223,4 @@ def open_camera(source: str, cfg):
         if not cap.isOpened():
             raise CameraError(f"{p}: not a video OpenCV can decode")
         return CaptureCamera(cap, cfg, f"file:{p.name}", paced=True)
-    if s == "sim":
-        raise CameraError("'sim' needs the simulator's address: sim://HOST:PORT (companion sim sets it)")
-    raise CameraError(f"{s!r} is not a device, gst: pipeline, video file, image folder or sim:// address")
+    raise CameraError(f"{s!r} is not a device, gst: pipeline, video file or image folder")

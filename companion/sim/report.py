@@ -1,7 +1,7 @@
 """report.json of a simulated flight: pure functions of the three logs.
 
-Inputs: the mock PX4 log (modes, setpoints: :mod:`companion.sim.mock_px4`), the peer's ground truth
-(:mod:`companion.sim.peer`) and the app-side records of the runner (:class:`FlightRecord`).
+Inputs: the mock PX4 log (modes, setpoints: :mod:`companion.sim.px4.mavlink_peer`), the peer's ground truth
+(:mod:`companion.sim.drivers.peer`) and the app-side records of the runner (:class:`FlightRecord`).
 The flight window is [first OFFBOARD engagement, stop]: ``duration_s`` counts from there and every
 fraction below is over that window (``time_to_offboard_s`` says how long start-up took).
 """
@@ -17,9 +17,21 @@ from pathlib import Path
 import numpy as np
 
 
+# Fields that measure the host, not the flight: everything else in a lockstep report is the same for
+# the same profile, scenario, seed and latency model (tests/test_sim_lockstep.py).
+WALL_FIELDS = ("wall_time_s", "real_time_factor", "git_commit", "render_ms_mean", "perception_ms_mean", "cpu_s",
+               "simulated_s_per_cpu_s")
+
+
+def comparable(rep: dict) -> dict:
+    """The report without its wall-clock and commit fields."""
+    return {k: v for k, v in rep.items() if k not in WALL_FIELDS}
+
+
 @dataclass
 class FlightRecord:
-    """What the runner's observer saw in the app (times: time.monotonic())."""
+    """What the driver's observer saw in the app (times: the app's clock -- monotonic in real time,
+    simulated seconds in lockstep)."""
 
     processed: list = field(default_factory=list)  # (t_s, seq, truth_box or None, n_detections)
     estimates: list = field(default_factory=list)  # (t_s, state, box (4,), frame_seq)

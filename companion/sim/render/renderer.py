@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from companion.frames import PinholeCamera
-from companion.sim.world import Body, Face, World
+from companion.sim.world.geometry import Body, Face, World
 
 NEAR_M = 0.05
 CAMERA_MIN_HEIGHT_M = 0.08

@@ -347,11 +347,11 @@ def write_eval_outputs(out_dir: Path, name: str, rec: Recording, rows: list[dict
                        trackers: dict[str, np.ndarray], notes: list[str], render: bool) -> dict:
     """The files `companion eval` writes (metrics.json, summary.md, success.png, precision.png,
     render/NAME.mp4), with ``ref`` as the annotation, for one recording seen as one sequence."""
-    from companion.commands.eval import write_summary
     from companion.eval.datasets import Sequence
     from companion.eval.metrics import sequence_metrics
     from companion.eval.plots import precision_plot, success_plot
     from companion.eval.runner import summarise
+    from companion.eval.summary import write_summary
 
     out_dir.mkdir(parents=True, exist_ok=True)
     per: dict[str, dict] = {}

@@ -85,19 +85,23 @@ class _Client:
             pass
         finally:
             self.alive = False
-            try:
-                self.sock.close()
-            except OSError:
-                pass
+            # shutdown before close: a close() alone, while the ack thread is blocked in recv on
+            # this socket, sends no FIN (Linux keeps it open for that call) and the client would
+            # never see the end (seen as a flaky test under load)
+            for op in (lambda: self.sock.shutdown(socket.SHUT_RDWR), self.sock.close):
+                try:
+                    op()
+                except OSError:
+                    pass
 
     def close(self) -> None:
-        with self.cv:
-            self.alive = False
-            self.cv.notify()
         try:
             self.sock.shutdown(socket.SHUT_RDWR)
         except OSError:
             pass
+        with self.cv:
+            self.alive = False
+            self.cv.notify()
 
 
 class FrameServer:

@@ -1,6 +1,6 @@
 """The app's flight states, counters and the read-only snapshot the live view reads.
 
-State machine (system.md, implemented in :mod:`companion.app`)::
+State machine (system.md, implemented in :mod:`companion.app.core`)::
 
     CONNECTING -> WAITING_FOR_TARGET -> ARMED_STREAMING -> OFFBOARD_TRACKING <-> COASTING
                                                         \\-> LOST (level-out) -> HANDING_BACK

@@ -1,8 +1,13 @@
-"""The simulated vehicle seen by the mock PX4 peer: its state and the protocol of its physics.
+"""The simulated vehicle under the PX4 emulation: its state and the protocol of its physics.
 
 All in PX4 frames: world NED, body FRD, quaternion [w, x, y, z] FRD->NED.  A vehicle integrates
-its own dynamics given PX4-style attitude setpoints (the mock's emulated attitude loop lives in
-the vehicle implementation, since it depends on what the physics accepts).
+its own dynamics given what PX4's attitude controller outputs: a body-rate setpoint and the
+normalised collective thrust (the attitude loop itself is the emulation's,
+:mod:`companion.sim.px4.attitude`); its rate response stands for PX4's rate loop.
+
+* :mod:`.rotorpy_body`: rotorpy's rigid body, rotors and drag at 1.3 kg (the simulator's vehicle);
+* :mod:`.point_mass`: a point mass with the same first-order rate response (the mock PX4's
+  default when it runs alone, without rotorpy: link and protocol tests).
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ class Vehicle(Protocol):
 
     def state(self) -> VehicleState: ...
 
-    def step(self, dt_s: float, q_sp_frd_to_ned: np.ndarray, thrust_01: float) -> VehicleState:
-        """Advance ``dt_s`` seconds tracking the attitude setpoint with normalised thrust 0..1
+    def step(self, dt_s: float, rate_sp_frd_radps: np.ndarray, thrust_01: float) -> VehicleState:
+        """Advance ``dt_s`` seconds tracking the body-rate setpoint with normalised thrust 0..1
         (force = thrust_01 / hover_thrust_01 * m * g along -body z)."""
         ...

@@ -1,11 +1,10 @@
-"""A simple quadrotor for the mock PX4 peer: PX4-like attitude loop + point mass + drag + ground.
+"""A point-mass quadrotor for the mock PX4 peer alone: rate response + point mass + drag + ground.
 
 Frames: world NED (z down, ground at z = 0), body FRD, quaternion [w, x, y, z] FRD->NED.
 
-Model (enough to exercise the offboard link honestly; rotorpy physics come from the simulator):
-* attitude: PX4's attitude P loop, rate setpoint = 2 * sign(w) * imag(q^-1 q_sp) * P
-  (P = 6.5 roll/pitch, 2.8 yaw), rate limits 220 / 200 deg/s, then a first-order rate response
-  (time constant ``rate_tau_s``, about 20 ms like PX4's tuned rate loop);
+Model (enough to exercise the offboard link honestly; the simulator flies rotorpy's rigid body):
+* rates: a first-order response to the emulation's body-rate setpoint (time constant
+  ``rate_tau_s``, about 20 ms like PX4's tuned rate loop);
 * thrust: first-order motor lag ``motor_tau_s`` (SIH's T_TAU 0.05 s); force along -body z
   = thrust_01 / hover_thrust_01 * m * g (px4.md: no hover scaling in PX4 itself);
 * translation: gravity + thrust + linear drag -k_d v; the ground stops the vehicle (landing
@@ -18,25 +17,22 @@ import math
 
 import numpy as np
 
-from companion.frames import GRAVITY_MPS2, quat_conj, quat_mul, quat_normalize, quat_to_rot
+from companion.frames import GRAVITY_MPS2, quat_mul, quat_normalize, quat_to_rot
 from companion.sim.vehicle import VehicleState
 
 
-class SimpleVehicle:
+class PointMassVehicle:
     """Implements :class:`companion.sim.vehicle.Vehicle`."""
 
     def __init__(self, mass_kg: float = 1.3, hover_thrust_01: float = 0.5,
                  position_ned_m=(0.0, 0.0, -2.0), yaw_rad: float = 0.0,
                  drag_per_s: float = 0.35, rate_tau_s: float = 0.02, motor_tau_s: float = 0.05,
-                 att_p=(6.5, 6.5, 2.8), rate_max_degps=(220.0, 220.0, 200.0),
                  crash_speed_mps: float = 3.0, t_s: float = 0.0):
         self.mass_kg = float(mass_kg)
         self.hover_thrust_01 = float(hover_thrust_01)
         self.drag_per_s = float(drag_per_s)
         self.rate_tau_s = float(rate_tau_s)
         self.motor_tau_s = float(motor_tau_s)
-        self.att_p = np.asarray(att_p, float)
-        self.rate_max = np.radians(np.asarray(rate_max_degps, float))
         self.crash_speed_mps = float(crash_speed_mps)
         p = np.asarray(position_ned_m, float)
         on_ground = p[2] >= 0.0
@@ -52,20 +48,15 @@ class SimpleVehicle:
     def state(self) -> VehicleState:
         return self._s
 
-    def step(self, dt_s: float, q_sp_frd_to_ned: np.ndarray, thrust_01: float) -> VehicleState:
+    def step(self, dt_s: float, rate_sp_frd_radps: np.ndarray, thrust_01: float) -> VehicleState:
         s = self._s
         dt = float(dt_s)
         q = s.q_frd_to_ned
-        q_sp = np.asarray(q_sp_frd_to_ned, float)
-        if not np.all(np.isfinite(q_sp)) or np.linalg.norm(q_sp) < 1e-6:
-            q_sp = q  # PX4 rejects a non-finite setpoint: keep the attitude
+        rate_sp = np.asarray(rate_sp_frd_radps, float)
+        if not np.all(np.isfinite(rate_sp)):
+            rate_sp = np.zeros(3)
         thrust_sp = float(thrust_01) if math.isfinite(thrust_01) else 0.0
         thrust_sp = min(max(thrust_sp, 0.0), 1.0)
-
-        # PX4 attitude P loop (AttitudeControl.cpp, without the yaw de-weighting subtleties)
-        q_err = quat_mul(quat_conj(q), quat_normalize(q_sp))
-        rate_sp = 2.0 * math.copysign(1.0, q_err[0]) * q_err[1:] * self.att_p
-        rate_sp = np.clip(rate_sp, -self.rate_max, self.rate_max)
         a = min(1.0, dt / self.rate_tau_s)
         omega = s.omega_frd_radps + a * (rate_sp - s.omega_frd_radps)
         # integrate the attitude: q_dot = 0.5 q * [0, omega]
@@ -102,7 +93,7 @@ class SimpleVehicle:
         return self._s
 
 
-def make_simple_vehicle(options: dict) -> SimpleVehicle:
-    """Factory used by ``--vehicle simple`` (options: see ``companion.sim.mock_px4``)."""
+def make(options: dict) -> PointMassVehicle:
+    """Factory of the mock's ``--vehicle point-mass`` (options: see :mod:`companion.sim.px4.cli`)."""
     keys = ("mass_kg", "hover_thrust_01", "position_ned_m", "yaw_rad", "drag_per_s", "t_s")
-    return SimpleVehicle(**{k: options[k] for k in keys if k in options})
+    return PointMassVehicle(**{k: options[k] for k in keys if k in options})

@@ -1,6 +1,12 @@
-"""Command line of the mock PX4 (``python -m companion.sim.mock_px4 ...``): flags -> MockPx4.
+"""Command line of the mock PX4 (``python -m companion.sim.px4 ...``): flags -> MockPx4.
 
-Flags and the control channel are documented in :mod:`companion.sim.mock_px4`.
+The protocol and the control channel are documented in :mod:`companion.sim.px4.mavlink_peer`.
+``--vehicle point-mass`` (default: :mod:`companion.sim.vehicle.point_mass`, no rotorpy needed),
+``rotorpy`` (:mod:`companion.sim.vehicle.rotorpy_body`) or ``module:factory`` where
+``factory(options: dict) -> Vehicle`` (options: mass_kg, hover_thrust_01, position_ned_m, yaw_rad,
+physics_dt_s, profile, plus every ``--vehicle-opt K=V``); ``--extension module:function``
+(repeatable) where ``function(mock: MockPx4, options: dict)`` may call ``mock.add_hook`` and may
+return a hook (options from ``--ext-opt K=V``, values parsed as JSON when they parse).
 """
 
 from __future__ import annotations
@@ -13,7 +19,9 @@ import signal
 import sys
 import time
 
-from companion.sim.mock_px4 import DEFAULT_RATES_HZ, FAILSAFE_MODES, MODES, MockOptions, MockPx4
+from companion.sim.px4.emulator import MODES
+from companion.sim.px4.mavlink_peer import DEFAULT_RATES_HZ, FAILSAFE_MODES, MockOptions, MockPx4
+
 
 def _kv(items: list[str]) -> dict:
     out = {}
@@ -36,9 +44,8 @@ def _load(spec: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    import companion.sim.mock_px4 as mp
-
-    p = argparse.ArgumentParser(prog="python -m companion.sim.mock_px4", description=mp.__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m companion.sim.px4",
+                                description="The PX4 emulation over MAVLink (a mock PX4 for the real app).")
     p.add_argument("--mavlink", default="udpout:127.0.0.1:14540", help="pymavlink URL: udpout:HOST:PORT (to a MAVSDK udpin) or udpin:HOST:PORT")
     p.add_argument("--control-port", type=int, default=0)
     p.add_argument("--log", default=None, help="JSON-lines log of setpoints, modes and commands")
@@ -51,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", action="append", default=[], metavar="MSG=HZ", help="default stream rates, e.g. ATTITUDE=100")
     p.add_argument("--noise", action=argparse.BooleanOptionalAction, default=None, help="sensor noise (default: on with --profile)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--vehicle", default="simple", help="simple | module:factory")
+    p.add_argument("--vehicle", default="point-mass", help="point-mass | rotorpy | module:factory")
     p.add_argument("--vehicle-opt", action="append", default=[], metavar="K=V")
     p.add_argument("--extension", action="append", default=[], metavar="module:function")
     p.add_argument("--ext-opt", action="append", default=[], metavar="K=V")
@@ -92,11 +99,9 @@ def main(argv: list[str] | None = None) -> int:
              "position_ned_m": [0.0, 0.0, 0.0 if args.on_ground else -abs(args.altitude)],
              "yaw_rad": 0.0, "physics_dt_s": opt.physics_dt_s, "profile": profile, "t_s": time.monotonic()}
     vopts.update(_kv(args.vehicle_opt))
-    if args.vehicle == "simple":
-        from companion.sim.simple_vehicle import make_simple_vehicle
-        vehicle = make_simple_vehicle(vopts)
-    else:
-        vehicle = _load(args.vehicle)(vopts)
+    factory = {"point-mass": "companion.sim.vehicle.point_mass:make",
+               "rotorpy": "companion.sim.vehicle.rotorpy_body:make"}.get(args.vehicle, args.vehicle)
+    vehicle = _load(factory)(vopts)
     mock = MockPx4(vehicle, (), opt)
     ext_opts = _kv(args.ext_opt)
     ext_opts.setdefault("profile", profile)

@@ -18,8 +18,8 @@ import math
 
 import numpy as np
 
-from companion.sim import textures as tx
-from companion.sim.world import Body, Face, Ground, Path, World, box_faces, prism_faces, rect_face
+from companion.sim.world import textures as tx
+from companion.sim.world.geometry import Body, Face, Ground, Path, World, box_faces, prism_faces, rect_face
 
 SCENARIOS = ("corridor", "park-run", "occlusion", "distractors", "light", "orbit")
 INDOOR = {"corridor"}

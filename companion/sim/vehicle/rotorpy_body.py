@@ -1,14 +1,13 @@
-"""A 1.3 kg quadrotor on rotorpy's rigid body, motors and drag, flown by an emulation of PX4's
-multicopter attitude loop.
+"""A 1.3 kg quadrotor on rotorpy's rigid body, motors and drag, under the PX4 emulation's attitude
+loop (:mod:`companion.sim.px4.attitude` gives the body-rate setpoint).
 
 Promises (PX4 frames: world NED, body FRD, q [w, x, y, z] FRD->NED; rotorpy works in ENU/FLU with
 [x, y, z, w] quaternions and is converted at this edge only):
 
 * thrust: force = thrust_01 / hover_thrust_01 * m * g along -body z (px4.md), so the profile's hover
   thrust holds altitude exactly;
-* attitude: PX4's ``AttitudeControl`` law -- reduced (tilt-first) attitude, yaw de-weighted by
-  ``MC_YAW_WEIGHT``, rate setpoint = 2 sign(qe_w) imag(qe) * P, per-axis rate limits;
-* rate loop: a first-order response of ``rate_tau_s`` (PX4's PID rate loop is about 20 ms),
+* rate loop: a first-order response of ``rate_tau_s`` to the body-rate setpoint (PX4's PID rate
+  loop is about 20 ms),
   realised through rotorpy's ``cmd_ctbr`` (body-rate P gain 1 / tau) on top of its motor lag;
 * ground: the plane z_ned = 0.  Touching it faster than ``crash_speed_mps`` or tilted more than
   ``crash_tilt_deg`` is a crash: ``crashed`` turns True, the motors stop and stay stopped (a
@@ -21,6 +20,7 @@ Promises (PX4 frames: world NED, body FRD, q [w, x, y, z] FRD->NED; rotorpy work
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -28,7 +28,6 @@ import numpy as np
 from companion.frames import (
     M_ENU_NED,
     M_FLU_FRD,
-    quat_conj,
     quat_mul,
     quat_normalize,
     quat_to_rot,
@@ -37,53 +36,6 @@ from companion.frames import (
     rot_to_quat,
 )
 from companion.sim.vehicle import VehicleState
-
-# PX4 defaults (release parameters; px4.md).
-MC_ROLL_P = 6.5
-MC_PITCH_P = 6.5
-MC_YAW_P = 2.8
-MC_YAW_WEIGHT = 0.4
-RATE_MAX_RADPS = np.radians([220.0, 220.0, 200.0])
-
-
-def quat_between(src: np.ndarray, dst: np.ndarray, eps: float = 1e-5) -> np.ndarray:
-    """Shortest rotation taking vector src to dst (matrix::Quaternion(src, dst) in PX4)."""
-    cr = np.cross(src, dst)
-    dt = float(np.dot(src, dst))
-    if np.linalg.norm(cr) < eps and dt < 0:
-        a = np.abs(src)
-        axis = np.eye(3)[int(np.argmin(a))]
-        cr = np.cross(src, axis)
-        q = np.array([0.0, *cr])
-    else:
-        q = np.array([dt + math.sqrt(np.dot(src, src) * np.dot(dst, dst)), *cr])
-    return q / np.linalg.norm(q)
-
-
-def px4_rate_setpoint(q: np.ndarray, q_sp: np.ndarray, gains=(MC_ROLL_P, MC_PITCH_P, MC_YAW_P),
-                      yaw_weight: float = MC_YAW_WEIGHT, rate_max=RATE_MAX_RADPS) -> np.ndarray:
-    """PX4 AttitudeControl::update: body-rate setpoint (FRD, rad/s) from attitude q to setpoint q_sp."""
-    q = np.asarray(q, float)
-    qd = np.asarray(q_sp, float)
-    e_z = quat_to_rot(q)[:, 2]
-    e_z_d = quat_to_rot(qd)[:, 2]
-    qd_red = quat_between(e_z, e_z_d)
-    if abs(qd_red[1]) > 1 - 1e-5 or abs(qd_red[2]) > 1 - 1e-5:
-        qd_red = qd  # thrust vectors opposite: the full attitude is the reduced one
-    else:
-        qd_red = quat_mul(qd_red, q)  # world-frame reduced desired attitude
-    q_mix = quat_mul(quat_conj(qd_red), qd)
-    if q_mix[0] < 0:
-        q_mix = -q_mix
-    w = min(1.0, max(-1.0, q_mix[0]))
-    z = min(1.0, max(-1.0, q_mix[3]))
-    qd = quat_mul(qd_red, np.array([math.cos(yaw_weight * math.acos(w)), 0.0, 0.0, math.sin(yaw_weight * math.asin(z))]))
-    qe = quat_mul(quat_conj(q), qd)
-    if qe[0] < 0:
-        qe = -qe
-    rate = 2.0 * qe[1:] * np.asarray(gains, float)
-    return np.clip(rate, -np.asarray(rate_max), np.asarray(rate_max))
-
 
 def scaled_hummingbird_params(mass_kg: float = 1.3) -> dict:
     """rotorpy's hummingbird, mass and inertia scaled to ``mass_kg`` (same geometry and rotors:
@@ -139,6 +91,7 @@ class RotorpyVehicle:
         self._on_ground = False
         self.crashed = False
         self.crash_reason = ""
+        self._state: VehicleState | None = None
         self.last_rate_sp_frd = np.zeros(3)
         self.last_thrust_n = self.mass_kg * g
 
@@ -180,8 +133,11 @@ class RotorpyVehicle:
 
     # ------------------------------------------------------------------ protocol
     def state(self) -> VehicleState:
+        """The truth now (cached until the next step or crash: treat it as read-only)."""
+        if self._state is not None:
+            return self._state
         s = self._rp_state
-        return VehicleState(
+        self._state = VehicleState(
             t_s=self._t,
             position_ned_m=M_ENU_NED @ s["x"],
             velocity_ned_mps=M_ENU_NED @ s["v"],
@@ -191,10 +147,11 @@ class RotorpyVehicle:
             on_ground=bool(self._on_ground),  # plain bools: the mock puts them in JSON
             crashed=bool(self.crashed),
         )
+        return self._state
 
     def measured(self) -> VehicleState:
         """The state as the autopilot's sensors report it: gyro, accel and attitude noise added."""
-        st = self.state()
+        st = dataclasses.replace(self.state())
         gn, an, qn = self.noise
         r = self._rng
         if gn:
@@ -211,11 +168,13 @@ class RotorpyVehicle:
         if not self.crashed:
             self.crashed = True
             self.crash_reason = reason
+            self._state = None
 
-    def step(self, dt_s: float, q_sp_frd_to_ned: np.ndarray, thrust_01: float) -> VehicleState:
+    def step(self, dt_s: float, rate_sp_frd_radps: np.ndarray, thrust_01: float) -> VehicleState:
         dt_s = float(dt_s)
         if dt_s <= 0:
             return self.state()
+        self._state = None
         s = self._rp_state
         v_before = s["v"].copy()
         if self.crashed:
@@ -231,12 +190,10 @@ class RotorpyVehicle:
             self._specific_force_frd = np.zeros(3) if x[2] > 0.0 else R.T @ np.array([0.0, 0.0, -self._g])
             self._on_ground = bool(x[2] <= 0.0)
             return self.state()
-        q = self._q_frd_ned(s["q"])
-        q_sp = np.asarray(q_sp_frd_to_ned, float)
-        thrust = float(np.clip(thrust_01, 0.0, 1.0))
-        if not np.all(np.isfinite(q_sp)) or np.linalg.norm(q_sp) < 1e-6 or not math.isfinite(thrust):
-            q_sp, thrust = q, 0.0
-        rate_sp = px4_rate_setpoint(q, quat_normalize(q_sp))
+        rate_sp = np.asarray(rate_sp_frd_radps, float)
+        thrust = min(max(float(thrust_01), 0.0), 1.0) if math.isfinite(thrust_01) else math.nan
+        if not np.all(np.isfinite(rate_sp)) or not math.isfinite(thrust):
+            rate_sp, thrust = np.zeros(3), 0.0
         self.last_rate_sp_frd = rate_sp
         self.last_thrust_n = thrust / self.hover_thrust_01 * self.mass_kg * self._g
         control = {"cmd_thrust": self.last_thrust_n, "cmd_w": M_FLU_FRD @ rate_sp}
@@ -266,7 +223,7 @@ _OPTION_KEYS = {"mass_kg", "hover_thrust_01", "position_ned_m", "yaw_rad", "rate
 
 
 def make(options: dict | None = None, **kwargs) -> RotorpyVehicle:
-    """Factory for the mock's ``--vehicle companion.sim.rotorpy_vehicle:make``: ``options`` is the
+    """Factory of the mock's ``--vehicle rotorpy``: ``options`` is the
     mock's dict (mass_kg, hover_thrust_01, position_ned_m, yaw_rad, physics_dt_s, profile, ...);
     keys it does not know are ignored, keyword arguments override.  Sensor noise stays off here:
     the mock adds the profile's noise to what it sends (``measured()`` is for direct use)."""

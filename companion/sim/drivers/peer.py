@@ -1,25 +1,21 @@
-"""The simulator peer process: the mock PX4 (MAVLink) + the rotorpy vehicle + a scenario + the
-synthetic camera + the frame server + a ground-truth log.
+"""The real-time simulator peer process: the PX4 emulation over MAVLink + the rotorpy vehicle + a
+scenario + the synthetic camera + the frame server + a ground-truth log.
 
-Run (``companion sim`` does this for you)::
+Run (``companion sim --clock realtime`` does this for you)::
 
-    python -m companion.sim.peer --scenario park-run --seed 0 --profile P.toml \\
+    python -m companion.sim.drivers.peer --scenario park-run --seed 0 --profile P.toml \\
         --mavlink udpout:127.0.0.1:14540 --frame-port 5600 --truth-log truth.jsonl --log px4.jsonl
 
-Every other flag goes to :mod:`companion.sim.mock_px4` unchanged.  The camera is a mock extension
+Every other flag goes to :mod:`companion.sim.px4.cli` unchanged.  The camera is a mock extension
 (:func:`attach`): the physics hook shares the newest vehicle state with a render PROCESS (niced,
 so that the GIL and a busy host never stall the mock's physics and telemetry), which draws a
-frame every ``1 / sim.camera_rate_hz`` s and publishes it on 127.0.0.1:frame_port.
+frame every ``1 / sim.camera_rate_hz`` s and publishes it on 127.0.0.1:frame_port.  With
+``--parent-pid`` the peer (and its renderer) end when that process dies, however it died.
 
-Scenario time: t = 0 at the first physics step in OFFBOARD (the target waits for the drone), so a
-seed gives the same target path whatever the app's start-up took.  Collisions with the scenario's
-bodies and walls are checked at 50 Hz and crash the vehicle (``VehicleState.crashed``).
-
-Ground-truth log (JSON lines, ``t_s`` = ``time.monotonic()``):
-``{"kind": "truth", "t_s", "t_world", "mode", "pos", "vel", "q", "omega", "crashed", "on_ground",
-"target_pos", "target_speed", "collision"}`` at 50 Hz, ``{"kind": "frame", "seq", "t_s", "t_world",
-"truth", "in_image", "visible", "render_ms"}`` per frame, ``{"kind": "camera", ...}`` once and
-``{"kind": "render_stats", ...}`` every second.
+Scenario clock, collisions and the ``truth`` records: :mod:`companion.sim.drivers.scene`.
+Ground-truth log (JSON lines, ``t_s`` = ``time.monotonic()``): ``truth`` at 50 Hz,
+``{"kind": "frame", "seq", "t_s", "t_world", "truth", "in_image", "visible", "render_ms"}`` per
+frame, ``{"kind": "camera", ...}`` once and ``{"kind": "render_stats", ...}`` every second.
 """
 
 from __future__ import annotations
@@ -31,11 +27,7 @@ import time
 import numpy as np
 
 from companion.frames import PinholeCamera, quat_to_rot
-
-
-def camera_from_profile(profile) -> PinholeCamera:
-    c = profile.camera
-    return PinholeCamera(c.fx_px, c.fy_px, c.cx_px, c.cy_px, c.width_px, c.height_px, profile.sim.camera_mount_pitch_deg)
+from companion.sim.drivers.common import camera_from_profile
 
 
 _N_SHARED = 13  # valid, t, t_world, pos(3), q(4), omega(3)
@@ -47,10 +39,12 @@ def render_main(cfg: dict, shared, stop, port_q, parent_pid: int) -> None:
     telemetry win the CPU on a busy host; exits when the parent goes away."""
     import os
 
-    from companion.sim import scenarios
-    from companion.sim.frame_link import FrameServer
+    from companion.sim.drivers.lifetime import die_with_parent
     from companion.sim.render import Renderer
+    from companion.sim.render.frame_link import FrameServer
+    from companion.sim.world import scenarios
 
+    die_with_parent(parent_pid)
     try:
         os.setpriority(os.PRIO_PROCESS, 0, int(cfg.get("nice", 2)))  # absolute: the mock may run raised
     except OSError:
@@ -127,7 +121,8 @@ class SimCamera:
         import multiprocessing as mp
         import os
 
-        from companion.sim import scenarios
+        from companion.sim.drivers.scene import Scene
+        from companion.sim.world import scenarios
 
         profile = options.get("profile")
         if profile is None:
@@ -140,9 +135,8 @@ class SimCamera:
         self.rate_hz = float(options.get("camera_rate_hz", profile.sim.camera_rate_hz))
         path = options.get("truth_log")
         self._log = open(path, "a", buffering=1, encoding="utf-8") if path else None
-        self.t_go: float | None = None
-        self.immediate = bool(options.get("start_immediately", False))
-        self._last_truth_t = -1.0
+        self.scene = Scene(self.world, mock.vehicle, write=self.write,
+                           start_immediately=bool(options.get("start_immediately", False)))
         c = self.camera
         cfg = {"scenario": self.world.name, "seed": self.seed, "fx": c.fx_px, "fy": c.fy_px, "cx": c.cx_px,
                "cy": c.cy_px, "width": c.width_px, "height": c.height_px,
@@ -169,34 +163,12 @@ class SimCamera:
         if self._log is not None:
             self._log.write(json.dumps(rec, separators=(",", ":")) + "\n")
 
-    def t_world(self, t: float) -> float:
-        return 0.0 if self.t_go is None else t - self.t_go
-
     # called by the mock after every physics step (its thread): keep it cheap
     def hook(self, t: float, state, mode: str) -> None:
-        if self.t_go is None and (mode == "OFFBOARD" or self.immediate):
-            self.t_go = t
-        tw = self.t_world(t)
+        tw = self.scene.after_physics(t, state, mode)
         with self._shared.get_lock():
             self._shared[:] = [1.0, t, tw, *map(float, state.position_ned_m), *map(float, state.q_frd_to_ned),
                                *map(float, state.omega_frd_radps)]
-        if t - self._last_truth_t < 0.02:
-            return
-        self._last_truth_t = t
-        hit = None
-        if not state.crashed:
-            hit = self.world.collision(state.position_ned_m, tw)
-            if hit is not None and hasattr(self.mock.vehicle, "crash"):
-                self.mock.vehicle.crash(f"collided with {hit}")
-        tgt = self.world.target
-        self.write({"kind": "truth", "t_s": t, "t_world": tw, "mode": mode,
-                    "pos": [round(float(x), 4) for x in state.position_ned_m],
-                    "vel": [round(float(x), 4) for x in state.velocity_ned_mps],
-                    "q": [round(float(x), 5) for x in state.q_frd_to_ned],
-                    "omega": [round(float(x), 4) for x in state.omega_frd_radps],
-                    "crashed": bool(state.crashed), "on_ground": bool(state.on_ground),
-                    "target_pos": [round(float(x), 4) for x in tgt.centre(tw)],
-                    "target_speed": round(tgt.path.speed_at(tw), 3), "collision": hit})
 
     def close(self) -> None:
         self._stop.set()
@@ -210,7 +182,7 @@ class SimCamera:
 
 
 def attach(mock, options: dict):
-    """Mock extension: ``--extension companion.sim.peer:attach`` with ``--ext-opt scenario=NAME
+    """Mock extension: ``--extension companion.sim.drivers.peer:attach`` with ``--ext-opt scenario=NAME
     seed=N frame_port=P truth_log=FILE [camera_rate_hz=HZ] [start_immediately=true]``."""
     import atexit
 
@@ -223,9 +195,11 @@ def attach(mock, options: dict):
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
-    from companion.sim import mock_px4, scenarios
+    from companion.sim.drivers.lifetime import die_with_parent
+    from companion.sim.px4 import cli
+    from companion.sim.world import scenarios
 
-    p = argparse.ArgumentParser(prog="python -m companion.sim.peer", add_help=True,
+    p = argparse.ArgumentParser(prog="python -m companion.sim.drivers.peer", add_help=True,
                                 description="simulator peer: mock PX4 + rotorpy + scenario + camera")
     p.add_argument("--scenario", default="park-run", choices=scenarios.SCENARIOS)
     p.add_argument("--frame-port", type=int, default=0)
@@ -238,11 +212,16 @@ def main(argv: list[str] | None = None) -> int:
                         "still renders when that frame is 3 ticks old); all: render every tick")
     p.add_argument("--start-immediately", action="store_true",
                    help="scenario time starts now, not at the first OFFBOARD")
+    p.add_argument("--parent-pid", type=int, default=None,
+                   help="end when this process dies (companion sim passes its own pid)")
     p.add_argument("--priority", type=int, default=-10,
                    help="nice value of the mock (physics + telemetry), default -10 where permitted: a real "
                         "autopilot never stalls, so a busy host must not make the simulated one stall")
     args, rest = p.parse_known_args(argv)
     import os
+
+    if args.parent_pid is not None:
+        die_with_parent(args.parent_pid)
 
     try:
         os.setpriority(os.PRIO_PROCESS, 0, args.priority)
@@ -259,11 +238,11 @@ def main(argv: list[str] | None = None) -> int:
             assert len(start) == 3
         except (ValueError, AssertionError):
             raise SystemExit(f"peer: --start-ned {args.start_ned!r}: expected N,E,D in metres") from None
-    ext = ["--vehicle", "companion.sim.rotorpy_vehicle:make",
+    ext = ["--vehicle", "rotorpy",
            "--vehicle-opt", f"position_ned_m={json.dumps(start)}",
            "--vehicle-opt", f"yaw_rad={world.drone_start_yaw_rad}",
            "--altitude", str(-start[2]),
-           "--extension", "companion.sim.peer:attach",
+           "--extension", "companion.sim.drivers.peer:attach",
            "--ext-opt", f"scenario={args.scenario}", "--ext-opt", f"seed={seed}",
            "--ext-opt", f"frame_port={args.frame_port}"]
     if args.truth_log:
@@ -273,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.start_immediately:
         ext += ["--ext-opt", "start_immediately=true"]
     ext += ["--ext-opt", f"render_mode={args.render}"]
-    return mock_px4.main(rest + ext)
+    return cli.main(rest + ext)
 
 
 if __name__ == "__main__":

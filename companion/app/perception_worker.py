@@ -1,0 +1,115 @@
+"""The perception stage: newest frame -> detections -> the tracker, in three synchronous steps.
+
+``capture(frame)`` (the frame is the app's newest; the mask box for the re-feed is read from the
+tracker), ``detect(frame, mask)`` (``perception.process``; errors counted, never raised) and
+``deliver(frame, detections)`` (a pending point prompt -> ``tracker.select_point``, else
+``tracker.update``; a coasting / lost target asks the detector for a whole-frame search on the
+next frame).  The real-time supervisor runs the three back to back in a worker thread
+(:meth:`PerceptionStage.run_worker`, newest frame only, nothing blocks the control loop); the
+lockstep simulator runs ``capture`` + ``detect`` at the camera instant and ``deliver`` after the
+modelled perception latency.  The tracker sits behind the app's lock (or its own, see
+:meth:`companion.app.flight.FlightApp.tracker_guard`).
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import logging
+
+from companion.messages import Detections, Frame, TrackState
+
+log = logging.getLogger("companion.app")
+
+
+@functools.lru_cache(maxsize=64)
+def _takes_image(fn) -> bool:
+    try:
+        return "image_bgr" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def image_kw(method, frame) -> dict:
+    """``{"image_bgr": ...}`` when the tracker method takes the frame (its template layer), else {}."""
+    if frame is None:
+        return {}
+    return {"image_bgr": frame.image_bgr} if _takes_image(getattr(method, "__func__", method)) else {}
+
+
+class PerceptionStage:
+    def __init__(self, app):
+        self.app = app  # a FlightApp: its tracker, perception, lock, counters, observers
+
+    def capture(self, frame: Frame):
+        """Take ``frame`` as the newest; -> the box to mask in its re-feed (None: no target)."""
+        app = self.app
+        app.last_frame_t_s = app.clock.now()
+        app.frame = frame
+        app.counters.frames += 1
+        app.notify("on_frame", frame)
+        trk = app.tracker
+        if app.perception is None or trk is None or not app.selected:
+            return None
+        with app.tracker_guard():
+            return trk.mask_box()
+
+    def detect(self, frame: Frame, mask) -> Detections | None:
+        app = self.app
+        if app.perception is None:
+            return None
+        try:
+            return app.perception.process(frame, mask)
+        except Exception as e:
+            app.counters.perception_errors += 1
+            if app.counters.perception_errors <= 3:
+                log.error("perception failed on frame %d: %s", frame.seq, e)
+            return None
+
+    def deliver(self, frame: Frame, dets: Detections) -> None:
+        app = self.app
+        trk = app.tracker
+        app.detections = dets
+        app.notify("on_detections", frame, dets)
+        if trk is None:
+            return
+        est = None
+        try:
+            with app.tracker_lock:
+                point, app.pending_point = app.pending_point, None
+            with app.tracker_guard():
+                if point is not None:
+                    x, y = point
+                    est = trk.select_point(dets, x, y, **image_kw(trk.select_point, frame))
+                    app.selected = est.state != TrackState.IDLE
+                    log.info("target selected at (%.0f, %.0f): %s", x, y, est.state.value)
+                elif app.selected:
+                    est = trk.update(dets, **image_kw(trk.update, frame))
+        except Exception as e:
+            app.counters.tracker_errors += 1
+            log.error("tracker update failed: %s", e)
+        if est is not None:
+            app.estimate = est
+            app.notify("on_estimate", est)
+            if est.state in (TrackState.COASTING, TrackState.LOST):
+                # re-detection: the next frame's proposals search the whole frame, not only
+                # around the (possibly wrong) prediction
+                ask = getattr(getattr(app.perception, "detector", None), "request_full_search", None)
+                if ask is not None:
+                    ask()
+
+    def process(self, frame: Frame) -> None:
+        """All three steps, now."""
+        mask = self.capture(frame)
+        dets = self.detect(frame, mask)
+        if dets is not None:
+            self.deliver(frame, dets)
+
+    def run_worker(self, camera, stop) -> None:
+        """The real-time worker thread: the camera's newest frame, until ``stop`` is set."""
+        while not stop.is_set():
+            frame = camera.latest()
+            if frame is None:
+                stop.wait(0.002)
+                continue
+            self.process(frame)

@@ -1,0 +1,200 @@
+"""The real-time supervisor: ``companion run``'s driver of the flight core (asyncio + MAVSDK).
+
+``await App(...).run()``: connect; then tick at ``controller.rate_hz`` (the :class:`Ticker`'s
+absolute deadlines on the app's real-time clock, no drift), the camera and the perception worker
+in their own threads, the command watchdog in another; the requests of the core (OFFBOARD, arm,
+offboard stop) as asyncio tasks whose answers go back to the core.  One place where the state
+changes (the core, through :meth:`FlightApp.apply`) and one orderly way out (:meth:`_shutdown`).
+
+Safety (what the app promises; the decisions are :mod:`companion.app.core`'s):
+* OFFBOARD is requested only after ``safety.pre_offboard_stream_s`` of streamed setpoints
+  ("pilot": never requested, the app waits for the pilot to switch).  A refusal is reported
+  (state reason, ``offboard_refused``) and the app stops streaming; it never retries by itself.
+* Every command is sanitised (finite, unit q, tilt and thrust limits) and must be younger than
+  ``safety.command_max_age_s``.  A watchdog THREAD checks the freshness of what was last sent:
+  when the loop stalls (a blocking command source, anything) it disables sending and asks PX4
+  for HOLD, so MAVSDK's 20 Hz re-send of the last setpoint never keeps flying it.
+* Heartbeat loss, stale or non-finite telemetry, a command source that raises: stop commanding,
+  hand back (offboard stop -> HOLD).  The pilot leaving OFFBOARD: yield, never switch back.
+* SIGTERM / SIGINT: hand back if engaged, destroy MAVSDK, ``run()`` returns 0 (well under 2 s).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import gc
+import logging
+import signal
+import threading
+
+from companion.app import core as C
+from companion.app.flight import FlightApp
+from companion.app.state import FlightState
+from companion.app.ticker import Ticker
+from companion.app.watchdog import CommandWatchdog
+from companion.io.autopilot import LinkError
+
+log = logging.getLogger("companion.app")
+S = FlightState
+
+
+class App(FlightApp):
+    def __init__(self, profile, *, handle_signals: bool = True, **kw):
+        super().__init__(profile, **kw)
+        self.handle_signals = handle_signals
+        self._stop_reason: str | None = None
+        self._stop_event: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._threads_stop = threading.Event()
+        self._threads: list = []
+        self._tasks: dict[str, asyncio.Task] = {}
+
+    # ------------------------------------------------------------------ public API
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Thread-safe: the loop hands back (if engaged) and ``run()`` returns."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+        loop, ev = self._loop, self._stop_event
+        if loop is not None and ev is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(ev.set)
+
+    async def run(self) -> int:
+        self._loop = asyncio.get_running_loop()
+        self._stop_event = asyncio.Event()
+        if self._stop_reason is not None:
+            self._stop_event.set()
+        installed = []
+        if self.handle_signals:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                try:
+                    self._loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
+                    installed.append(sig)
+                except (NotImplementedError, RuntimeError, ValueError):
+                    pass
+        code = 0
+        try:
+            log.info("connecting to %s", self.link.url)
+            connect = asyncio.ensure_future(self.link.connect())
+            stop_wait = asyncio.ensure_future(self._stop_event.wait())
+            await asyncio.wait({connect, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+            stop_wait.cancel()
+            if not connect.done():
+                connect.cancel()
+                self.handle(C.LinkFailed(f"stopped while connecting ({self._stop_reason})"))
+                return 0
+            try:
+                connect.result()
+            except LinkError as e:
+                log.error("%s", e)
+                self.handle(C.LinkFailed(f"link error: {e}"))
+                return 2
+            # Everything allocated so far (torch, numpy, MAVSDK, the test runner...) is permanent:
+            # freezing it keeps full collections from scanning it (43-85 ms gen2 pauses measured
+            # in a pytest process, enough to trip the 100 ms command watchdog).
+            gc.collect()
+            gc.freeze()
+            self._start_threads()
+            self._do(self.handle(C.LinkReady()))
+            await self._control_loop()
+        finally:
+            await self._shutdown()
+            for sig in installed:
+                self._loop.remove_signal_handler(sig)
+        return code
+
+    # ------------------------------------------------------------------ threads and the loop
+    def _start_threads(self) -> None:
+        wd = CommandWatchdog(self, self._threads_stop)
+        self._threads = [wd]
+        wd.start()
+        if self.camera is not None:
+            self.camera.start()
+            t = threading.Thread(target=self.stage.run_worker, args=(self.camera, self._threads_stop),
+                                 name="companion-perception", daemon=True)
+            self._threads.append(t)
+            t.start()
+
+    async def _control_loop(self) -> None:
+        dt = 1.0 / self.profile.controller.rate_hz
+        ticker = Ticker(self.clock, self.profile.controller.rate_hz, self._loop,
+                        lambda: self._threads_stop.is_set() or self._stop_event.is_set())
+        ticker.start()
+        stop_wait = asyncio.ensure_future(self._stop_event.wait())
+        last = self.clock.now()
+        c = self.counters
+        try:
+            while not self._stop_event.is_set() and self.state != S.DONE:
+                tick_wait = asyncio.ensure_future(ticker.event.wait())
+                await asyncio.wait({tick_wait, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+                if not tick_wait.done():
+                    tick_wait.cancel()
+                    break
+                ticker.event.clear()
+                now = self.clock.now()
+                if now - last > 1.5 * dt:
+                    c.overruns += 1
+                    c.max_late_ms = max(c.max_late_ms, (now - last - dt) * 1e3)
+                last = now
+                try:
+                    self._do(self.tick(now))
+                except Exception:  # a bug in a tick must end in a hand-back, not a crash
+                    log.exception("control tick failed")
+                    self._do(self.handle(C.Fault("internal error in the control tick")))
+                c.ticks += 1
+        finally:
+            stop_wait.cancel()
+
+    # ------------------------------------------------------------------ the core's requests
+    def _do(self, requests) -> None:
+        for r in requests:
+            if isinstance(r, C.StartOffboard):
+                self._spawn("start", self.link.start_offboard(),
+                            lambda res: C.OffboardResult(res.ok, res.reason, self.clock.now()))
+            elif isinstance(r, C.CancelStart):
+                t = self._tasks.pop("start", None)
+                if t is not None and not t.done():
+                    t.cancel()
+            elif isinstance(r, C.Arm):
+                self._spawn("arm", self.link.arm(), lambda res: C.ArmResult(res.ok, res.reason))
+            elif isinstance(r, C.StopOffboard):
+                self._spawn(f"hold-{r.purpose}", self.link.stop_offboard(timeout_s=r.timeout_s),
+                            lambda res, p=r.purpose: C.HoldResult(res.ok, res.reason, p))
+            elif isinstance(r, C.Finish):
+                self.request_stop(r.reason)
+
+    def _spawn(self, name: str, coro, to_event) -> None:
+        async def run():
+            res = await coro
+            self._do(self.handle(to_event(res)))
+
+        self._tasks[name] = asyncio.ensure_future(run())
+
+    # ------------------------------------------------------------------ the way out
+    async def _shutdown(self) -> None:
+        reason = self._stop_reason or "shutdown"
+        handback = self._tasks.get("hold-handback")
+        if handback is not None and not handback.done():
+            try:
+                await asyncio.wait_for(asyncio.shield(handback), 0.5)
+            except (asyncio.TimeoutError, Exception):
+                pass
+        self.drain()  # a watchdog trip, say, that no tick took
+        for r in self.apply(self.core.shutdown(self.clock.now(), reason)):
+            if isinstance(r, C.StopOffboard):  # awaited here: SIGTERM -> exit within 2 s, even on a dead link
+                res = await self.link.stop_offboard(timeout_s=r.timeout_s)
+                self.handle(C.HoldResult(res.ok, res.reason, r.purpose))
+        self.link.disable_commanding()
+        for name in ("start", "arm"):
+            t = self._tasks.get(name)
+            if t is not None and not t.done():
+                t.cancel()
+        self._threads_stop.set()
+        for t in self._threads:
+            t.join(timeout=0.5)
+        if self.camera is not None:
+            try:
+                self.camera.close()
+            except Exception as e:
+                log.warning("camera close: %s", e)
+        self.link.close()
+        self.apply(self.core.finish(reason))
