@@ -122,3 +122,15 @@ def test_state_flags_are_plain_bools():
     v.crash("test")
     s = att_step(v, np.array([1.0, 0, 0, 0]), 0.0)
     assert type(s.crashed) is bool and type(s.on_ground) is bool
+
+
+def test_the_fast_attitude_law_is_the_readable_one():
+    from companion.sim.px4.attitude import px4_rate_setpoint_reference
+
+    rng = np.random.default_rng(7)
+    for i in range(3000):
+        q = quat_from_euler_zyx(*rng.uniform(-1.5, 1.5, 3))
+        qs = q.copy() if i % 50 == 0 else quat_from_euler_zyx(*rng.uniform(-3.0, 3.0, 3))
+        if i % 7 == 0:
+            qs = -qs  # the same attitude, the other sign
+        assert np.allclose(px4_rate_setpoint(q, qs), px4_rate_setpoint_reference(q, qs), rtol=0, atol=1e-12)

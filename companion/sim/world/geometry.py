@@ -11,6 +11,7 @@ metrics read the same geometry, so the true image box is the box of the projecte
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -29,10 +30,11 @@ class Face:
     two_sided: bool = False  # environment faces are seen from both sides
     shade: float = 1.0  # constant brightness factor (cheap lighting)
 
-    @property
+    @functools.cached_property
     def normal(self) -> np.ndarray:
         """Outward normal: textures are laid upright as seen from outside (e1 = the viewer's
-        right, e2 = down), so outward = e2 x e1."""
+        right, e2 = down), so outward = e2 x e1.  (Cached: e1 and e2 are never changed after a
+        face is made; a transformed face is a new one.)"""
         a, b = self.e2, self.e1
         n = np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
         return n / math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
@@ -179,17 +181,25 @@ class Body:
         R, p = self.pose(t)
         return [f.transformed(R, p) for f in self.faces]
 
+    @functools.cached_property
+    def _vertices(self) -> np.ndarray:
+        """Every face's vertices in the body frame (a body's faces are fixed once it is made)."""
+        return np.concatenate([f.vertices for f in self.faces])
+
     def world_vertices(self, t: float) -> np.ndarray:
         R, p = self.pose(t)
-        return np.concatenate([f.vertices for f in self.faces]) @ R.T + p
+        return self._vertices @ R.T + p
 
     def centre(self, t: float) -> np.ndarray:
         v = self.world_vertices(t)
         return 0.5 * (v.min(axis=0) + v.max(axis=0))
 
+    @functools.cached_property
+    def _radius_xy(self) -> float:
+        return float(np.max(np.linalg.norm(self._vertices[:, :2], axis=1)))
+
     def radius_xy(self) -> float:
-        v = np.concatenate([f.vertices for f in self.faces])
-        return float(np.max(np.linalg.norm(v[:, :2], axis=1)))
+        return self._radius_xy
 
 
 @dataclass
