@@ -22,7 +22,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 FIELDS = ("target_in_view_fraction", "tracked_fraction", "mean_iou", "distance_m_final", "distance_m_min",
-          "collided", "perception_rate_hz", "perception_latency_s", "real_time_factor")
+          "collided", "offboard_time_fraction", "perception_rate_hz", "perception_latency_s", "real_time_factor",
+          "simulated_s_per_cpu_s")
 
 
 def _seeds(spec: str) -> list[int]:
@@ -64,6 +65,8 @@ def main(argv=None) -> int:
     ap.add_argument("--clocks", default="lockstep,realtime")
     ap.add_argument("--perception", choices=("pipeline", "oracle"), default="pipeline")
     ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--width", type=int, default=None, help="frame width (default: the profile's)")
+    ap.add_argument("--height", type=int, default=None)
     ap.add_argument("--table", action="store_true", help="only print the table of what is there")
     a = ap.parse_args(argv)
     out = Path(a.out)
@@ -82,7 +85,7 @@ def main(argv=None) -> int:
                     d = out / clock / f"{sc}-s{seed}"
                     l0, t0 = os.getloadavg()[0], time.time()
                     rep = fly(None, sc, seed, clock=clock, perception=a.perception, out_dir=d, duration_s=a.duration,
-                              video=False, liveview=False, echo=lambda *x: None)
+                              video=False, liveview=False, width=a.width, height=a.height, echo=lambda *x: None)
                     row = {"scenario": sc, "clock": clock, "seed": seed, "wall_s": round(time.time() - t0, 1),
                            "load_1min": round((l0 + os.getloadavg()[0]) / 2, 1), "git_commit": rep.get("git_commit"),
                            **{f: rep.get(f) for f in FIELDS}}
