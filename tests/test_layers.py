@@ -33,8 +33,8 @@ FLOORS = {
 }
 SUB_FLOORS = {
     "companion.sim": {"world": 0, "vehicle": 1, "px4": 2, "render": 3, "report": 3, "plots": 3, "drivers": 4},
-    "companion.app": {"state": 0, "core": 1, "watchdog": 2, "perception_worker": 1, "flight": 2, "ticker": 0,
-                      "supervisor": 3},
+    "companion.app": {"state": 0, "signals": 0, "core": 1, "watchdog": 2, "perception_worker": 1, "flight": 2,
+                      "ticker": 0, "supervisor": 3},
 }
 
 

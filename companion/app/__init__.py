@@ -1,6 +1,7 @@
 """The app: one flight core, two drivers.
 
 * :mod:`~companion.app.core`      the state machine and the per-tick decisions (pure, synchronous);
+* :mod:`~companion.app.signals`   its vocabulary: tick inputs, events in, actions out;
 * :mod:`~companion.app.flight`    the parts and one tick (predict -> core -> actions), driver-neutral;
 * :mod:`~companion.app.perception_worker`  newest frame -> detections -> tracker;
 * :mod:`~companion.app.watchdog`  the freshness of what was last sent;

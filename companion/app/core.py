@@ -14,6 +14,8 @@ or the lockstep simulator (:mod:`companion.sim.drivers.lockstep`).  The command 
 controller and the two hover holds) are synchronous objects the core calls itself: which one flies
 is a state decision.  Tests drive every transition with plain calls.
 
+Its inputs and outputs are the values of :mod:`companion.app.signals` (re-exported here).
+
 What the core promises (the app's safety rules, states in :mod:`companion.app.state`):
 
 * OFFBOARD is requested once per streaming phase, after ``safety.pre_offboard_stream_s`` of
@@ -32,15 +34,38 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
-from typing import Any
 
+from companion.app.signals import (  # noqa: F401  (re-exported: the core's vocabulary)
+    Action,
+    Arm,
+    ArmResult,
+    CancelStart,
+    CommandRejected,
+    DisableCommanding,
+    EnableCommanding,
+    Event,
+    Fault,
+    Finish,
+    HoldResult,
+    LinkFailed,
+    LinkReady,
+    OffboardResult,
+    ReleaseTarget,
+    SelectTarget,
+    Send,
+    Step,
+    StartOffboard,
+    StopOffboard,
+    TickInputs,
+    Transition,
+    WatchdogTrip,
+)
 from companion.app.state import COMMANDING, ENGAGED, Counters, FlightState, effective_track_state
 from companion.config import Profile
 from companion.control.hover import HoverHold
 from companion.control.limits import sanitize
 from companion.io.prompt import Release
-from companion.messages import AttitudeThrust, ImuSample, LinkStatus, TargetEstimate, TrackState
+from companion.messages import ImuSample, LinkStatus, TargetEstimate, TrackState
 
 log = logging.getLogger("companion.app")
 S = FlightState
@@ -48,154 +73,6 @@ S = FlightState
 # PX4 reports OFFBOARD within a heartbeat of accepting it; this long without it = it never did.
 OFFBOARD_CONFIRM_S = 3.0
 SHUTDOWN_HOLD_TIMEOUT_S = 0.8  # SIGTERM -> exit within 2 s, even on a dead link
-
-
-# ---------------------------------------------------------------------------------------- actions
-@dataclass(frozen=True)
-class Transition:
-    old: FlightState
-    new: FlightState
-    reason: str
-
-
-@dataclass(frozen=True)
-class Send:
-    """Send this (sanitised) setpoint, unless it is older than ``safety.command_max_age_s`` by the
-    driver's clock (then report :class:`CommandRejected`)."""
-
-    command: AttitudeThrust
-
-
-@dataclass(frozen=True)
-class EnableCommanding:
-    """Allow sends; the freshness clock of the watchdog starts now."""
-
-
-@dataclass(frozen=True)
-class DisableCommanding:
-    pass
-
-
-@dataclass(frozen=True)
-class StartOffboard:
-    """Ask PX4 for OFFBOARD; answer with :class:`OffboardResult`."""
-
-
-@dataclass(frozen=True)
-class CancelStart:
-    """Forget a pending OFFBOARD request (its answer, if one still comes, is handled)."""
-
-
-@dataclass(frozen=True)
-class Arm:
-    """Ask PX4 to arm; answer with :class:`ArmResult`."""
-
-
-@dataclass(frozen=True)
-class StopOffboard:
-    """Offboard stop -> PX4 HOLD; answer with :class:`HoldResult` of the same ``purpose``."""
-
-    purpose: str  # "handback" | "cleanup" (OFFBOARD granted after we gave up) | "shutdown"
-    timeout_s: float | None = None
-
-
-@dataclass(frozen=True)
-class ReleaseTarget:
-    """Drop the target: the tracker's release, no pending point prompt, no selection."""
-
-
-@dataclass(frozen=True)
-class SelectTarget:
-    """Select the target as the operator asked (a point or a box prompt)."""
-
-    prompt: Any
-
-
-@dataclass(frozen=True)
-class Finish:
-    """The flight is over (``safety.exit_when_done``): the driver stops."""
-
-    reason: str
-
-
-Action = Transition | Send | EnableCommanding | DisableCommanding | StartOffboard | CancelStart | Arm | \
-    StopOffboard | ReleaseTarget | SelectTarget | Finish
-
-
-# ---------------------------------------------------------------------------------------- events
-@dataclass(frozen=True)
-class LinkReady:
-    reason: str = "autopilot connected"
-
-
-@dataclass(frozen=True)
-class LinkFailed:
-    reason: str
-
-
-@dataclass(frozen=True)
-class OffboardResult:
-    ok: bool
-    reason: str
-    t_s: float  # when the answer arrived
-
-
-@dataclass(frozen=True)
-class ArmResult:
-    ok: bool
-    reason: str
-
-
-@dataclass(frozen=True)
-class HoldResult:
-    ok: bool
-    reason: str
-    purpose: str = "handback"
-
-
-@dataclass(frozen=True)
-class WatchdogTrip:
-    """The watchdog found the last SENT setpoint too old; it already stopped sending and (in
-    OFFBOARD) asked PX4 for HOLD itself."""
-
-    reason: str
-
-
-@dataclass(frozen=True)
-class CommandRejected:
-    reason: str
-
-
-@dataclass(frozen=True)
-class Fault:
-    """A bug in a driver's tick: hand back."""
-
-    reason: str
-
-
-Event = LinkReady | LinkFailed | OffboardResult | ArmResult | HoldResult | WatchdogTrip | CommandRejected | Fault
-
-
-# ---------------------------------------------------------------------------------------- inputs
-@dataclass(frozen=True)
-class TickInputs:
-    imu: ImuSample | None
-    link: LinkStatus
-    estimate: TargetEstimate | None = None  # the tracker's prediction for ``now`` (None: none)
-    selected: bool = False  # a target is selected (with no tracker: a prompt came)
-    frame_age_s: float | None = None  # since the newest camera frame; None = no camera + tracker
-    prompts: tuple = ()
-    events: tuple = ()
-
-
-@dataclass
-class Step:
-    state: FlightState
-    actions: list = field(default_factory=list)
-
-    @property
-    def transitions(self) -> list[Transition]:
-        return [a for a in self.actions if isinstance(a, Transition)]
 
 
 # ---------------------------------------------------------------------------------------- the core
