@@ -20,7 +20,7 @@ import numpy as np
 # Fields that measure the host, not the flight: everything else in a lockstep report is the same for
 # the same profile, scenario, seed and latency model (tests/test_sim_lockstep.py).
 WALL_FIELDS = ("wall_time_s", "real_time_factor", "git_commit", "render_ms_mean", "perception_ms_mean", "cpu_s",
-               "simulated_s_per_cpu_s")
+               "simulated_s_per_cpu_s", "host_load_1min")
 
 
 def comparable(rep: dict) -> dict:

@@ -203,7 +203,14 @@ def write_outputs(out: Path, *, scenario: str, profile_name: str, seed: int, per
     """report.json, app.jsonl and flight.png in ``out`` from its px4.jsonl / truth.jsonl and ``rec``."""
     from companion.sim.plots import flight_png
 
+    import os
+
     cam = prof.camera
+    extra = dict(extra)
+    try:  # the host's load when the flight ended: real-time flights and speeds depend on it
+        extra["host_load_1min"] = round(os.getloadavg()[0], 2)
+    except OSError:
+        extra["host_load_1min"] = None
     px4_log, truth_log = out / "px4.jsonl", out / "truth.jsonl"
     rep = build_report(scenario=scenario, profile=profile_name, seed=seed, px4_log=px4_log, truth_log=truth_log,
                        rec=rec, camera_wh=(cam.width_px, cam.height_px), principal_px=(cam.cx_px, cam.cy_px),
