@@ -127,7 +127,10 @@ class TrackerConfig(_Section):
     # Beyond the paper: the pixel template layer (companion/tracking/template.py) that refines the
     # loose proposals.  lambda_template = 0 and template_carry = false switch it off.
     lambda_template: NonNeg = 0.0  # weight of IOU(template box, b) in the combined score
-    template_backend: Literal["ncc", "csrt", "off"] = "ncc"  # csrt needs opencv-contrib (else ncc)
+    template_backend: Literal["ncc", "csrt", "nanotrack", "off"] = "ncc"  # csrt needs opencv-contrib (else ncc)
+    # nanotrack: OpenCV's TrackerNano with the user's NanoTrack V2 ONNX files (*backbone*.onnx and
+    # *head*.onnx) in this folder (~ expanded; a relative path is taken from the working directory)
+    template_weights_dir: str = ""
     template_blend: Unit = 0.5  # weight of the chosen proposal in the fused box (1 = proposal only)
     template_fuse_min_iou: Unit = 0.3  # blend only when the proposal and the template agree this much
     template_min_conf: Unit = 0.5  # template estimates below this confidence are ignored
@@ -145,6 +148,12 @@ class TrackerConfig(_Section):
     # the constant-velocity prediction alone is a weak cue (companion eval --ablation shows it).
     lambda_ekf_no_gyro: NonNeg | None = None
     ekf: EkfConfig = EkfConfig()
+
+    @model_validator(mode="after")
+    def _nanotrack_needs_weights(self) -> "TrackerConfig":
+        if self.template_backend == "nanotrack" and not self.template_weights_dir.strip():
+            raise ValueError("template_backend = \"nanotrack\" needs template_weights_dir (the folder of its two ONNX files)")
+        return self
 
 
 # --------------------------------------------------------------------------- controller

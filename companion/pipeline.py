@@ -62,8 +62,12 @@ def build_parts(profile: Profile, *, camera=None):
         except (OSError, RuntimeError, ValueError) as e:
             raise StartupError(f"perception ({profile.perception.backend}) failed to load: {e}") from None
         from companion.tracking import Tracker
+        from companion.tracking.template import TemplateError
 
-        tracker = Tracker(profile.tracker, cam_model)
+        try:
+            tracker = Tracker(profile.tracker, cam_model)
+        except TemplateError as e:
+            raise StartupError(f"tracker template layer ({profile.tracker.template_backend}): {e}") from None
     return perception, tracker, _command_source(profile, cam_model, camera is not None)
 
 

@@ -1,12 +1,16 @@
 """The pixel template layer: locates a moving textured target, fuses with proposals, carries misses."""
 
+from pathlib import Path
+
+import cv2
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from companion.config import TrackerConfig
 from companion.messages import Detections, TrackState
 from companion.tracking import Tracker
-from companion.tracking.template import NccTemplate, build_template_layer
+from companion.tracking.template import NanoTemplate, NccTemplate, TemplateError, build_template_layer
 
 RNG = np.random.default_rng(3)
 TEX = np.repeat(np.repeat(RNG.integers(0, 255, (6, 4, 3), dtype=np.uint8), 5, 0), 5, 1)  # 5-px blocks
@@ -94,3 +98,63 @@ def test_lambda_ekf_no_gyro_applies_only_until_a_gyro_sample():
     tr.predict(0.15, np.zeros(3))
     tr.update(_dets(0.2, 2, [[104, 100, 20, 30]]))
     assert tr._gyro_seen and tr._score > s0  # the EKF term now counts
+
+
+# ---------------------------------------------------------------- nanotrack (bring-your-own weights)
+NANO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "models" / "nanotrack-v2"
+needs_nano = pytest.mark.skipif(not NANO.is_dir(), reason="../shared/data/models/nanotrack-v2 not beside the checkout")
+
+
+def _nano_cfg(d, **kw):
+    return _cfg(template_backend="nanotrack", template_weights_dir=str(d), **kw)
+
+
+def test_nanotrack_config_needs_a_folder():
+    with pytest.raises(ValidationError, match="template_weights_dir"):
+        TrackerConfig(template_backend="nanotrack")
+    with pytest.raises(ValidationError):
+        TrackerConfig(template_backend="siamrpn")
+    assert TrackerConfig(template_backend="nanotrack", template_weights_dir="/x").template_weights_dir == "/x"
+
+
+def test_nanotrack_bad_folders_are_start_up_errors(tmp_path):
+    with pytest.raises(TemplateError, match="does not exist"):
+        build_template_layer(_nano_cfg(tmp_path / "missing"))
+    with pytest.raises(TemplateError, match="no backbone"):
+        build_template_layer(_nano_cfg(tmp_path))
+    (tmp_path / "nanotrack_backbone.onnx").write_bytes(b"\x08\x07not an onnx model at all")
+    (tmp_path / "nanotrack_head.onnx").write_bytes(b"\x00" * 64)
+    with pytest.raises(TemplateError, match="do not load"):
+        build_template_layer(_nano_cfg(tmp_path))
+    (tmp_path / "second_backbone.onnx").write_bytes(b"")
+    with pytest.raises(TemplateError, match="exactly one"):
+        build_template_layer(_nano_cfg(tmp_path))
+
+
+@needs_nano
+def test_nanotrack_swapped_pair_is_refused(tmp_path):
+    # the real files, read in place through links whose names swap their roles
+    (tmp_path / "x_backbone.onnx").symlink_to(NANO / "nanotrack_head_sim_v2.onnx")
+    (tmp_path / "x_head.onnx").symlink_to(NANO / "nanotrack_backbone_sim_v2.onnx")
+    with pytest.raises(TemplateError, match="do not load / run"):
+        build_template_layer(_nano_cfg(tmp_path))
+
+
+@needs_nano
+def test_nanotrack_layer_tracks_and_drives_the_tracker():
+    layer = build_template_layer(_nano_cfg(NANO))
+    assert isinstance(layer, NanoTemplate)
+    big = lambda x, y: cv2.resize(_image(x, y), (640, 480), interpolation=cv2.INTER_NEAREST)  # noqa: E731
+    layer.start(big(100, 100), np.array([200.0, 200.0, 40.0, 60.0]))
+    box, conf = layer.locate(big(106, 98), np.array([200.0, 200.0, 40.0, 60.0]))
+    assert 0.5 < conf <= 1.0
+    assert abs(box[0] - 212) <= 4 and abs(box[1] - 196) <= 4
+    # behind the same interface the tracker carries missed detections with it (template_carry)
+    cfg = _nano_cfg(NANO)
+    tr = Tracker(cfg, None, refiner=build_template_layer(cfg))
+    d0 = Detections(0.0, 0, (640, 480), np.array([[200, 200, 40, 60]], np.float32), np.ones(1, np.float32))
+    tr.select_point(d0, 220, 230, image_bgr=big(100, 100))
+    for k in range(1, 5):
+        est = tr.update(Detections.empty(0.1 * k, k, (640, 480)), image_bgr=big(100 + 3 * k, 100))
+    assert est.state == TrackState.TRACKING
+    assert abs(est.measured_box_xywh_px[0] - (200 + 24)) <= 5

@@ -159,6 +159,15 @@ def run(args: argparse.Namespace) -> int:
                 return 2
     perception = None
     if any(sp.kind == "companion" for sp in specs):
+        from companion.tracking.template import TemplateError, build_template_layer
+
+        try:  # a bad template layer (nanotrack weights) is a start-up error, not one per sequence
+            for sp in specs:
+                if sp.kind == "companion":
+                    build_template_layer((base.with_overrides(sp.overrides) if sp.overrides else base).tracker)
+        except TemplateError as e:
+            print(f"companion eval: tracker template layer: {e}", file=sys.stderr)
+            return 2
         from companion.perception import PerceptionError, build_perception
 
         try:

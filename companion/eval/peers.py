@@ -8,8 +8,6 @@ so the start box is rounded.  CSRT, KCF and MedianFlow live in opencv-contrib (M
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 
@@ -32,17 +30,12 @@ def _factory(name: str, nanotrack_dir: str | None):
     elif name == "nanotrack":
         if not nanotrack_dir:
             raise PeerUnavailable("nanotrack needs --nanotrack-dir DIR with its two ONNX files")
-        d = Path(nanotrack_dir)
-        bb = sorted(d.glob("*backbone*.onnx"))
-        hd = sorted(d.glob("*head*.onnx"))
-        if not bb or not hd:
-            raise PeerUnavailable(f"nanotrack: no *backbone*.onnx / *head*.onnx in {d}")
+        from companion.tracking.template import TemplateError, nanotrack_factory
 
-        def f():
-            p = cv2.TrackerNano_Params()
-            p.backbone = str(bb[0])
-            p.neckhead = str(hd[0])
-            return cv2.TrackerNano_create(p)
+        try:
+            f = nanotrack_factory(nanotrack_dir)  # the same loader (and checks) as the template layer's
+        except TemplateError as e:
+            raise PeerUnavailable(str(e)) from None
     else:
         raise PeerUnavailable(f"unknown tracker {name!r} (known: companion, {', '.join(PEERS)})")
     if f is None:

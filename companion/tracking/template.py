@@ -10,12 +10,20 @@ Backends (``tracker.template_backend``):
 * ``ncc``: multi-scale normalised cross-correlation (``cv2.matchTemplate``) of a slowly updated
   template in a window around the last box (main OpenCV only);
 * ``csrt``: OpenCV's discriminative correlation filter with channel and spatial reliability
-  (opencv-contrib), re-initialised on the fused box when it drifts from it.
+  (opencv-contrib), re-initialised on the fused box when it drifts from it;
+* ``nanotrack``: bring-your-own learned layer -- OpenCV's ``TrackerNano`` (a Siamese tracker) with
+  the user's NanoTrack V2 ONNX files in ``template_weights_dir``; same interface and re-init rule as
+  ``csrt``, its confidence is the tracker's own classification score (``getTrackingScore``).
 ``build_template_layer`` returns None when the layer is off (``lambda_template == 0`` and
-``template_carry`` off) or the backend is unavailable.
+``template_carry`` off) or the backend is unavailable; it raises :class:`TemplateError` (at
+start-up, never in flight) when ``nanotrack``'s folder is missing, holds no usable pair of ONNX files,
+or the pair does not load and run in OpenCV.
 """
 
 from __future__ import annotations
+
+import os
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -131,11 +139,67 @@ class CsrtTemplate(_Layer):
         if not ok:
             return None, 0.0
         self._last = np.asarray(b, float)
-        return self._last.copy(), 1.0
+        return self._last.copy(), self._confidence()
+
+    def _confidence(self) -> float:
+        return 1.0  # CSRT reports success or failure only
 
     def learn(self, image, box):
         if _iou(self._last, box) < self.cfg.template_reinit_iou:
             self._init(image, box)
+
+
+class NanoTemplate(CsrtTemplate):
+    """``cv2.TrackerNano`` behind the CSRT layer's interface; build it with :func:`nanotrack_factory`."""
+
+    def _confidence(self) -> float:
+        c = float(self._t.getTrackingScore())
+        return min(max(c, 0.0), 1.0) if np.isfinite(c) else 0.0
+
+
+class TemplateError(Exception):
+    """The template layer cannot be built (message says why): a start-up error, like PerceptionError."""
+
+
+def nanotrack_factory(weights_dir: str | os.PathLike):
+    """A zero-argument factory of ``cv2.TrackerNano`` on the NanoTrack V2 pair in ``weights_dir``
+    (exactly one ``*backbone*.onnx`` and one ``*head*.onnx``), checked here: the folder exists, the
+    pair loads and tracks one synthetic frame.  Raises :class:`TemplateError` otherwise."""
+    d = Path(os.path.expanduser(str(weights_dir))).absolute()
+    if not str(weights_dir).strip():
+        raise TemplateError("nanotrack needs a weights folder (tracker.template_weights_dir)")
+    if not d.is_dir():
+        raise TemplateError(f"nanotrack weights folder {d} does not exist or is not a folder")
+    bb, hd = sorted(d.glob("*backbone*.onnx")), sorted(d.glob("*head*.onnx"))
+    if len(bb) != 1 or len(hd) != 1:
+        raise TemplateError(f"nanotrack weights folder {d}: needs exactly one *backbone*.onnx and one *head*.onnx, "
+                            f"found {[p.name for p in bb] or 'no backbone'} and {[p.name for p in hd] or 'no head'}")
+    create = getattr(cv2, "TrackerNano_create", None)
+    if create is None or not hasattr(cv2, "TrackerNano_Params"):
+        raise TemplateError(f"this OpenCV ({cv2.__version__}) has no TrackerNano (OpenCV >= 4.7 with its dnn module)")
+
+    def factory():
+        p = cv2.TrackerNano_Params()
+        p.backbone = str(bb[0])
+        p.neckhead = str(hd[0])
+        return create(p)
+
+    # one synthetic frame: a corrupt file fails to load, a swapped / foreign pair fails to run
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (128, 128, 3), dtype=np.uint8)
+    try:
+        t = factory()
+        t.init(img, (48, 48, 32, 32))
+        ok, _ = t.update(img)
+        score = float(t.getTrackingScore())
+    except cv2.error as e:
+        msg = " ".join(str(e).split())
+        raise TemplateError(f"nanotrack weights {bb[0].name} + {hd[0].name} in {d} do not load / run in OpenCV "
+                            f"{cv2.__version__}: {msg[:300]}") from None
+    if not ok or not np.isfinite(score):
+        raise TemplateError(f"nanotrack weights {bb[0].name} + {hd[0].name} in {d} load but do not track "
+                            f"(a frame tracked on itself failed, score {score})")
+    return factory
 
 
 def build_template_layer(cfg):
@@ -144,6 +208,8 @@ def build_template_layer(cfg):
     backend = getattr(cfg, "template_backend", "ncc")
     if backend == "off":
         return None
+    if backend == "nanotrack":  # the user asked for their learned layer: no silent fallback
+        return NanoTemplate(cfg, nanotrack_factory(getattr(cfg, "template_weights_dir", "")))
     if backend == "csrt":
         f = getattr(cv2, "TrackerCSRT_create", None) or getattr(getattr(cv2, "legacy", None), "TrackerCSRT_create", None)
         if f is None:
