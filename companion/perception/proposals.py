@@ -44,12 +44,12 @@ class ProposalGenerator:
         self._mser = cv2.MSER_create(delta=1, min_area=30, max_area=14400)
 
     # --- one image, one scale -------------------------------------------------------------
-    def _raw(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Boxes (x, y, w, h) in ``gray``'s pixels and the dilated union edge map."""
+    def _raw(self, gray: np.ndarray, extra=()) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes (x, y, w, h) in ``gray``'s pixels and the dilated union edge map; ``extra``: more
+        single-channel images (same size) whose MSER regions join the boxes."""
         h, w = gray.shape
         self._mser.setMaxArea(max(int(h * w / 4), 60))
-        _, bboxes = self._mser.detectRegions(gray)
-        boxes = [np.asarray(bboxes, np.float32).reshape(-1, 4)]
+        boxes = [np.asarray(self._mser.detectRegions(ch)[1], np.float32).reshape(-1, 4) for ch in (gray, *extra)]
         edges_all = None
         for lo, hi in CANNY_THRESHOLDS:
             e = cv2.Canny(gray, lo, hi)
@@ -105,7 +105,8 @@ class ProposalGenerator:
         ring = np.maximum(ao - ai, 1)
         return np.clip((so - si) / ring, 0.0, 1.0).astype(np.float32)
 
-    def _at_scale(self, bgr: np.ndarray, long_side: int, scale: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def _at_scale(self, bgr: np.ndarray, long_side: int, scale: float | None = None,
+                  colour: bool = False, scored: bool = True) -> tuple[np.ndarray, np.ndarray]:
         h, w = bgr.shape[:2]
         if min(h, w) < 8:  # MSER needs a few pixels; nothing to propose in a sliver
             return np.zeros((0, 4), np.float32), np.zeros((0,), np.float32)
@@ -115,12 +116,16 @@ class ProposalGenerator:
             small = cv2.resize(bgr, (max(int(round(w * s)), 8), max(int(round(h * s)), 8)), interpolation=cv2.INTER_AREA)
         gray = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
         sx, sy = gray.shape[1] / w, gray.shape[0] / h
-        b, edges = self._raw(gray)
-        if len(b):
+        extra = ()
+        if colour:  # the opponent channels: a target of the ground's brightness but not its colour
+            lab = cv2.cvtColor(small, cv2.COLOR_BGR2LAB)
+            extra = (np.ascontiguousarray(lab[:, :, 1]), np.ascontiguousarray(lab[:, :, 2]))
+        b, edges = self._raw(gray, extra)
+        if len(b) and scored:
             contrast = 1.0 - np.exp(-self._contrast(b, small) / 30.0)
             scores = (contrast * (0.5 + 0.5 * self._ring_scores(b, edges))).astype(np.float32)
         else:
-            scores = np.zeros((0,), np.float32)
+            scores = np.zeros((len(b),), np.float32)
         b = b.copy()
         b[:, [0, 2]] /= sx
         b[:, [1, 3]] /= sy
@@ -193,12 +198,24 @@ class ProposalGenerator:
         hw, hh = self.window_factor * prior[2] / 2, self.window_factor * prior[3] / 2
         x0, y0 = int(max(0, np.floor(cx - hw))), int(max(0, np.floor(cy - hh)))
         x1, y1 = int(min(W, np.ceil(cx + hw))), int(min(H, np.ceil(cy + hh)))
+        return self._window_rect(bgr, (x0, y0, x1, y1), WINDOW_MAX_SIDE_PX)
+
+    def _window_rect(self, bgr: np.ndarray, rect, max_side: int, colour: bool = False,
+                     scored: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        x0, y0, x1, y1 = (int(v) for v in rect)
         if x1 - x0 < 8 or y1 - y0 < 8:
             return np.zeros((0, 4), np.float32), np.zeros((0,), np.float32)
-        b, s = self._at_scale(bgr[y0:y1, x0:x1], WINDOW_MAX_SIDE_PX)
+        b, s = self._at_scale(bgr[y0:y1, x0:x1], max_side, colour=colour, scored=scored)
         b[:, 0] += x0
         b[:, 1] += y0
         return b, s
+
+    def propose_window(self, bgr: np.ndarray, rect_xyxy, max_side_px: int = WINDOW_MAX_SIDE_PX,
+                       colour: bool = False) -> np.ndarray:
+        """Boxes (N, 4) float32 in frame pixels of the window ``(x0, y0, x1, y1)`` (integers, inside
+        ``bgr``), searched at native resolution up to a long side of ``max_side_px``; ``colour``:
+        MSER also on the CIE Lab a and b channels.  Unscored (the caller ranks them)."""
+        return self._window_rect(bgr, rect_xyxy, max_side_px, colour, scored=False)[0]
 
 
 def gate(boxes: np.ndarray, prior: np.ndarray) -> np.ndarray:

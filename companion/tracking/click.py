@@ -1,0 +1,190 @@
+"""Start on whatever is clicked: ``click_start(image, detections, x, y) -> ClickStart(box, reason)``.
+
+A click inside the image always gives a box that contains it (issue 13, item 2).  The frame's
+proposals are found at a reduced scale (``proposal_long_side_px``), so a small target (a car at
+100 m is 8x8 px in 1280x720) has none, and the proposal whose centre is nearest the click is often
+a neighbour or the background.  Here:
+
+1. **Candidates**: the frame's detections that contain the click, plus a native-resolution local
+   search -- the same MSER + Canny proposal generator, with MSER also on the Lab a / b channels (a
+   target of the ground's brightness but not its colour), on click-centred windows of
+   ``WINDOW_SIDES_PX`` (24 to 768 px, each at native resolution up to 480 px).  A local box that
+   touches an inner edge of its window is the window cutting a larger object, not an object: it is
+   dropped (the larger windows see that object whole).
+2. **Choice** (a product of three cues, no threshold): *support* -- an object is found again by
+   the windows of several scales, by the colour and grey searches and by the frame's detections, a
+   texture fragment or a chance edge group once (sum over the candidates of IoU^2: a soft count of
+   near-duplicates); *centredness* -- an operator clicks on the middle of what they mean, so
+   ``(1 - r)^2`` where ``r`` is the click's offset from the box centre in half-sides + 1 px (0 at
+   the centre, 1 on the border); *contrast* -- the CIE Lab distance between the box's mean colour
+   and a ring 25 % of its size around it, to the power 1/4 (a weak cue: it separates a tiny target
+   from its ground, but alone it prefers high-contrast fragments).  The exponents were chosen on
+   half of ``shared/data/sot`` (A: the 1st, 3rd, ... sequence by name) and the synthetic tiny
+   targets, and reported on the other half (see the issue-13 closing note).
+3. **Fallback** (no candidate contains the click): a centre-surround search over click-centred
+   boxes of 4 px to the frame size (steps of 2^(1/3), aspects 1:2, 1:1, 2:1) scored by the same
+   Lab contrast normalised by the ring's colour variance; the best box is the start.
+
+Without an image only the detections are used (support x centredness); when none contains the
+click the nearest-centre detection is taken (reason ``"nearest"``: the only case where the box
+may miss the click).  Measured (``tools/click_start_eval.py``) on every 5th frame of the 11
+sequences of ``shared/data/sot`` against the nearest-centre rule: see the issue-13 closing note.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from companion.perception.proposals import ProposalGenerator, iou_xywh
+
+WINDOW_SIDES_PX = (24, 48, 96, 192, 384, 768)
+WINDOW_MAX_SIDE_PX = 480  # a larger window is searched at this long side (the tracking path's bound)
+RING = 0.25  # contrast ring width, in box sizes (as the proposals' own objectness score)
+FALLBACK_MIN_SIDE_PX = 4.0
+FALLBACK_STEP = 2.0 ** (1.0 / 3.0)
+FALLBACK_ASPECTS = (0.5, 1.0, 2.0)  # w / h
+
+
+@dataclass(frozen=True)
+class ClickStart:
+    """The start box (x, y, w, h px, None = no start), why it was chosen, and the index of the
+    detection it is (-1 when it came from the local search or the fallback)."""
+
+    box_xywh_px: np.ndarray | None
+    reason: str  # "detection" | "local" | "fallback" | "nearest" | "outside" | "nothing"
+    detection_index: int = -1
+
+
+def _contains(boxes: np.ndarray, x: float, y: float) -> np.ndarray:
+    return (boxes[:, 0] <= x) & (x <= boxes[:, 0] + boxes[:, 2]) & (boxes[:, 1] <= y) & (y <= boxes[:, 1] + boxes[:, 3])
+
+
+def _centredness(boxes: np.ndarray, x: float, y: float) -> np.ndarray:
+    """1 - the click's offset from the centre in half-sides (Chebyshev), in [0, 1]."""
+    cx, cy = boxes[:, 0] + boxes[:, 2] / 2, boxes[:, 1] + boxes[:, 3] / 2
+    # half-sides + 1 px: a click on a box's border pixel is on the object (pixel quantisation)
+    r = np.maximum(np.abs(x - cx) / (boxes[:, 2] / 2 + 1.0), np.abs(y - cy) / (boxes[:, 3] / 2 + 1.0))
+    return np.clip(1.0 - r, 0.0, 1.0)
+
+
+def _rect_sums(ii: np.ndarray, x0, y0, x1, y1):
+    H, W = ii.shape[0] - 1, ii.shape[1] - 1
+    x0 = np.clip(np.round(x0), 0, W).astype(int); x1 = np.clip(np.round(x1), 0, W).astype(int)
+    y0 = np.clip(np.round(y0), 0, H).astype(int); y1 = np.clip(np.round(y1), 0, H).astype(int)
+    return ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0], np.maximum((x1 - x0) * (y1 - y0), 0)
+
+
+def _lab_contrast(image_bgr: np.ndarray, boxes: np.ndarray, normalised: bool = False) -> np.ndarray:
+    """Lab distance between each box's mean colour and its ring's (``normalised``: squared and
+    divided by the ring's colour variance + 1), computed on the crop the boxes and rings cover."""
+    if len(boxes) == 0:
+        return np.zeros(0)
+    H, W = image_bgr.shape[:2]
+    m = 1.0 + RING
+    x0 = int(max(0, np.floor((boxes[:, 0] - RING * boxes[:, 2]).min()) - 1))
+    y0 = int(max(0, np.floor((boxes[:, 1] - RING * boxes[:, 3]).min()) - 1))
+    x1 = int(min(W, np.ceil((boxes[:, 0] + m * boxes[:, 2]).max()) + 1))
+    y1 = int(min(H, np.ceil((boxes[:, 1] + m * boxes[:, 3]).max()) + 1))
+    lab = cv2.cvtColor(image_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2LAB).astype(np.float64)
+    ii = cv2.integral(lab, sdepth=cv2.CV_64F)
+    bx, by, bw, bh = boxes[:, 0] - x0, boxes[:, 1] - y0, boxes[:, 2], boxes[:, 3]
+    si, ai = _rect_sums(ii, bx, by, bx + bw, by + bh)
+    so, ao = _rect_sums(ii, bx - RING * bw, by - RING * bh, bx + m * bw, by + m * bh)
+    ar = ao - ai
+    inner = si / np.maximum(ai, 1)[:, None]
+    ring = (so - si) / np.maximum(ar, 1)[:, None]
+    d2 = ((inner - ring) ** 2).sum(axis=1)
+    if normalised:
+        ii2 = cv2.integral(lab * lab, sdepth=cv2.CV_64F)
+        qi, _ = _rect_sums(ii2, bx, by, bx + bw, by + bh)
+        qo, _ = _rect_sums(ii2, bx - RING * bw, by - RING * bh, bx + m * bw, by + m * bh)
+        var_ring = np.maximum((qo - qi) / np.maximum(ar, 1)[:, None] - ring ** 2, 0.0).sum(axis=1)
+        out = d2 / (var_ring + 1.0)
+    else:
+        out = np.sqrt(d2)
+    return np.where((ai > 0) & (ar > 0), out, 0.0)
+
+
+def local_candidates(image_bgr: np.ndarray, x: float, y: float, generator: ProposalGenerator | None = None) -> np.ndarray:
+    """Native-resolution proposals of click-centred windows that contain the click and are not cut
+    by their window (a box on an inner window edge is part of something larger)."""
+    gen = generator or ProposalGenerator()
+    H, W = image_bgr.shape[:2]
+    out = []
+    for side in WINDOW_SIDES_PX:
+        x0, y0 = int(max(0, math.floor(x - side / 2))), int(max(0, math.floor(y - side / 2)))
+        x1, y1 = int(min(W, math.ceil(x + side / 2))), int(min(H, math.ceil(y + side / 2)))
+        b = gen.propose_window(image_bgr, (x0, y0, x1, y1), WINDOW_MAX_SIDE_PX, colour=True).astype(np.float64)
+        if not len(b):
+            continue
+        cut = (((b[:, 0] <= x0 + 1) & (x0 > 0)) | ((b[:, 1] <= y0 + 1) & (y0 > 0))
+               | ((b[:, 0] + b[:, 2] >= x1 - 1) & (x1 < W)) | ((b[:, 1] + b[:, 3] >= y1 - 1) & (y1 < H)))
+        b = b[~cut]
+        out.append(b[_contains(b, x, y)])
+        if x0 == 0 and y0 == 0 and x1 == W and y1 == H:
+            break  # the window is the whole image: larger ones add nothing
+    return np.concatenate(out) if out else np.zeros((0, 4))
+
+
+def fallback_box(image_bgr: np.ndarray, x: float, y: float) -> np.ndarray:
+    """The click-centred box (4 px .. frame size, 3 aspects) with the highest variance-normalised
+    centre-surround Lab contrast."""
+    H, W = image_bgr.shape[:2]
+    boxes = []
+    s = FALLBACK_MIN_SIDE_PX
+    while s <= 2 * max(W, H):
+        for a in FALLBACK_ASPECTS:
+            w, h = s * math.sqrt(a), s / math.sqrt(a)
+            if w <= W and h <= H:
+                boxes.append([x - w / 2, y - h / 2, w, h])
+        s *= FALLBACK_STEP
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    if not len(b):
+        return np.array([x - 0.5, y - 0.5, 1.0, 1.0])
+    return b[int(np.argmax(_lab_contrast(image_bgr, b, normalised=True)))]
+
+
+def click_start(image_bgr: np.ndarray | None, detections, x_px: float, y_px: float) -> ClickStart:
+    """The start box for a click at (x_px, y_px) (full-frame pixels); pure, deterministic."""
+    if image_bgr is not None:
+        H, W = image_bgr.shape[:2]
+    elif detections is not None:
+        W, H = detections.image_size_wh_px
+    else:
+        return ClickStart(None, "nothing")
+    if not (math.isfinite(x_px) and math.isfinite(y_px)) or not (0 <= x_px < W and 0 <= y_px < H):
+        return ClickStart(None, "outside")
+    x, y = float(x_px), float(y_px)
+    dets = np.zeros((0, 4))
+    if detections is not None and len(detections):
+        dets = np.asarray(detections.boxes_xywh_px, np.float64).reshape(-1, 4)
+    ok = np.all(np.isfinite(dets), axis=1) & (dets[:, 2] > 0) & (dets[:, 3] > 0)
+    inside = np.flatnonzero(ok & _contains(np.where(ok[:, None], dets, 0.0), x, y))
+    if image_bgr is None:
+        if len(inside):
+            cand = dets[inside]
+            score = (iou_xywh(cand, cand) ** 2).sum(axis=1) * _centredness(cand, x, y) ** 2
+            i = int(inside[int(np.argmax(score))])
+            return ClickStart(dets[i].copy(), "detection", i)
+        if not ok.any():
+            return ClickStart(None, "nothing")
+        c = dets[:, :2] + dets[:, 2:] / 2
+        i = int(np.argmin(np.where(ok, np.hypot(c[:, 0] - x, c[:, 1] - y), np.inf)))
+        return ClickStart(dets[i].copy(), "nearest", i)
+    local = local_candidates(image_bgr, x, y)
+    cand = np.concatenate([dets[inside], local]) if len(inside) else local
+    if not len(cand):
+        return ClickStart(fallback_box(image_bgr, x, y), "fallback")
+    support = (iou_xywh(cand, cand) ** 2).sum(axis=1)
+    score = support * _lab_contrast(image_bgr, cand) ** 0.25 * _centredness(cand, x, y) ** 2
+    k = int(np.argmax(score))
+    if not score[k] > 0:  # every candidate is flat against its ring (or has the click on its border)
+        return ClickStart(fallback_box(image_bgr, x, y), "fallback")
+    if k < len(inside):
+        i = int(inside[k])
+        return ClickStart(dets[i].copy(), "detection", i)
+    return ClickStart(cand[k].copy(), "local")

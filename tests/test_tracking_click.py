@@ -1,0 +1,104 @@
+"""The click start (companion/tracking/click.py): a click always starts on the object under it,
+tiny far targets included; bad clicks give defined results."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from companion.messages import Detections
+from companion.perception.proposals import iou_xywh
+from companion.tracking.click import click_start
+
+SOT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sot"
+needs_sot = pytest.mark.skipif(not (SOT / "truck2").is_dir(), reason="../shared/data/sot not beside the checkout")
+
+
+def _dets(boxes, size=(1280, 720)):
+    b = np.asarray(boxes, np.float32).reshape(-1, 4)
+    return Detections(t_s=0.0, frame_seq=0, image_size_wh_px=size, boxes_xywh_px=b, scores=np.ones(len(b), np.float32))
+
+
+def _iou(a, b) -> float:
+    return float(iou_xywh(np.asarray(a, float)[None], np.asarray(b, float)[None])[0, 0])
+
+
+def _contains(b, x, y) -> bool:
+    return b[0] <= x <= b[0] + b[2] and b[1] <= y <= b[1] + b[3]
+
+
+def _real_frames():
+    """A drone frame (truck2's town, 1280x720) as the background and a real object (car16_1's red
+    car, first annotated box) as the texture."""
+    bg = cv2.imread(str(sorted((SOT / "truck2" / "img").iterdir())[60]))
+    car_img = cv2.imread(str(sorted((SOT / "car16_1" / "img").iterdir())[0]))
+    x, y, w, h = (np.loadtxt(SOT / "car16_1" / "groundtruth_rect.txt", delimiter=",", max_rows=1) - [1, 1, 0, 0]).astype(int)
+    return bg, car_img[y + h // 5:y + h - h // 5, x + w // 5:x + w - w // 5]  # its own pixels, not the road
+
+
+@needs_sot
+@pytest.mark.parametrize("w,h", [(8, 8), (11, 8), (21, 12)])
+def test_tiny_far_target_gets_its_own_box(w, h):
+    """The issue's far targets (11x8, 21x12 px in 1280x720) and a car at 100 m (8x8): the frame's
+    proposals (found at 480 px) miss them; the native local search finds them."""
+    bg, car = _real_frames()
+    rng = np.random.default_rng(w * 100 + h)
+    for _ in range(3):
+        img = bg.copy()
+        x, y = int(rng.integers(100, 1100)), int(rng.integers(100, 600))
+        img[y:y + h, x:x + w] = cv2.resize(car, (w, h), interpolation=cv2.INTER_AREA)
+        cx, cy = x + w / 2, y + h / 2
+        # the frame's detections: a quadrant and a block of the ground that contain the click off-centre
+        st = click_start(img, _dets([[0, 0, 640, 360], [x - 60, y - 20, 90, 70]]), cx, cy)
+        assert st.box_xywh_px is not None and _contains(st.box_xywh_px, cx, cy)
+        assert _iou(st.box_xywh_px, [x, y, w, h]) >= 0.5, (st, (x, y, w, h))
+
+
+def _scene():
+    """Grey textured ground, a 40x60 target with a darker 20x20 'shirt', a look-alike beside it."""
+    rng = np.random.default_rng(3)
+    img = np.clip(rng.normal(120, 6, (480, 640, 3)), 0, 255).astype(np.uint8)
+    img[200:260, 100:140] = (40, 60, 200)
+    img[215:235, 110:130] = (20, 30, 120)
+    img[200:260, 150:190] = (40, 60, 200)
+    return img
+
+
+def test_prefers_the_object_under_the_click_to_the_nearest_centre():
+    img = _scene()
+    target = [100, 200, 40, 60]
+    # detections: the whole frame, the pair of look-alikes, a box beside the click whose centre is
+    # nearer the click than the target's own
+    dets = _dets([[0, 0, 640, 480], [100, 200, 90, 60], target, [122, 228, 16, 8]], size=(640, 480))
+    st = click_start(img, dets, 118.0, 232.0)
+    assert st.box_xywh_px is not None and _contains(st.box_xywh_px, 118.0, 232.0)
+    assert _iou(st.box_xywh_px, target) >= 0.7, st
+    # the same without any detection: the local search alone finds it
+    st = click_start(img, _dets([], size=(640, 480)), 120.0, 230.0)
+    assert _iou(st.box_xywh_px, target) >= 0.5 and st.reason == "local", st
+
+
+def test_flat_image_falls_back_to_a_box_around_the_click():
+    img = np.full((240, 320, 3), 90, np.uint8)
+    st = click_start(img, None, 50.0, 60.0)
+    assert st.reason == "fallback" and _contains(st.box_xywh_px, 50.0, 60.0)
+    assert np.all(np.isfinite(st.box_xywh_px)) and st.box_xywh_px[2] > 0 and st.box_xywh_px[3] > 0
+
+
+def test_bad_clicks_and_no_image():
+    img = _scene()
+    d = _dets([[100, 200, 40, 60], [300, 300, 20, 20]], size=(640, 480))
+    for x, y in ((640.0, 10.0), (-1.0, 10.0), (float("nan"), 10.0), (10.0, float("inf"))):
+        assert click_start(img, d, x, y) == click_start(None, d, x, y)
+        assert click_start(img, d, x, y).box_xywh_px is None and click_start(img, d, x, y).reason == "outside"
+    assert click_start(None, None, 1.0, 1.0).reason == "nothing"
+    assert click_start(None, _dets([], size=(640, 480)), 1.0, 1.0).reason == "nothing"
+    # no image: a detection that contains the click, else (the only case) the nearest centre
+    st = click_start(None, d, 110.0, 210.0)
+    assert st.reason == "detection" and st.detection_index == 0
+    st = click_start(None, d, 290.0, 290.0)
+    assert st.reason == "nearest" and st.detection_index == 1
+    nan = _dets([[np.nan, 0, 10, 10], [0, 0, -1, 5]], size=(640, 480))
+    assert click_start(None, nan, 5.0, 5.0).reason == "nothing"
+    assert click_start(img, nan, 120.0, 230.0).box_xywh_px is not None  # NaN detections ignored, pixels used
