@@ -7,7 +7,9 @@ Each flight is ``companion.sim.drivers.fly.fly``; its report lands in OUT/CLOCK/
 row in OUT/rows.jsonl (flights already there are not flown again, so the tool resumes).  At the
 end (or with ``--table`` alone) it prints a markdown table: per scenario and clock, the mean and
 the spread over seeds of the fields that say whether it followed, with the host's load average
-while the flights ran.
+while the flights ran.  Real-time flights raise this process to nice -10 first, as
+``companion sim --clock realtime`` does (the peer raises itself too): their numbers are the
+product's at its deployed priority.
 """
 
 from __future__ import annotations
@@ -83,6 +85,11 @@ def main(argv=None) -> int:
                     if (sc, clock, seed) in done:
                         continue
                     d = out / clock / f"{sc}-s{seed}"
+                    if clock == "realtime":  # as `companion sim --clock realtime` does (the unit's Nice=-10)
+                        try:
+                            os.setpriority(os.PRIO_PROCESS, 0, -10)
+                        except OSError:
+                            pass
                     l0, t0 = os.getloadavg()[0], time.time()
                     rep = fly(None, sc, seed, clock=clock, perception=a.perception, out_dir=d, duration_s=a.duration,
                               video=False, liveview=False, width=a.width, height=a.height, echo=lambda *x: None)
