@@ -225,7 +225,8 @@ class RestrictedUnpickler(pickle.Unpickler):
         full = f"{module}.{name}"
         cls = self.placeholders.get(full)
         if cls is None:
-            cls = self.placeholders[full] = type(name, (Placeholder,), {"_qualname": full})
+            cls = self.placeholders[full] = type(name, (Placeholder,), {"_qualname": full,
+                                                                        "__module__": f"<placeholder {module}>"})
         return cls
 
     def _getattr(self, *args):
