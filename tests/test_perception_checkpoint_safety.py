@@ -107,6 +107,7 @@ def _payloads(marker: Path) -> dict[str, tuple[bytes, str]]:
         "getattr(os.path, 'join')": (getattr_(g("os", "path"), s("join")), "refused global '?os.path"),
         "torch.load": (call(g("torch", "load"), s(str(marker))), "refused global '?torch.load"),
         "torch.serialization.load": (call(g("torch.serialization", "load"), s("x")), "refused global"),
+        "torch._dynamo (torch's lazy submodule import)": (g("torch", "_dynamo"), "refused global '?torch._dynamo"),
         "subprocess.Popen via OBJ": (MARK + g("subprocess", "Popen") + touch + b"o", "refused global '?subprocess.Popen"),
         "os.system via INST (protocol 0)": (MARK + touch + b"i" + b"os\nsystem\n", "refused global '?os.system"),
         "builtins.eval": (call(g("builtins", "eval"), s(f"open({str(marker)!r}, 'w')")), "refused global '?builtins.eval"),

@@ -40,6 +40,9 @@ _SAFE_BUILTINS = {"set": set, "frozenset": frozenset, "slice": slice, "tuple": t
                   "dict": dict, "int": int, "float": float, "complex": complex, "bool": bool, "str": str,
                   "bytes": bytes, "bytearray": bytearray}
 _BUILTIN_MODULES = ("builtins", "__builtin__")
+# from the module's own dict: ``getattr(torch, name)`` on an unknown name would run torch's lazy
+# submodule import (torch._dynamo, torch.onnx ...) for whatever name a file gives
+_TORCH_DTYPES = {k: v for k, v in vars(torch).items() if isinstance(v, torch.dtype)}
 _MAX_ARCHIVE_BYTES = 4 << 30  # FastSAM-x.pt is 145 MB; a larger declared size is a zip bomb, not weights
 
 
@@ -63,7 +66,7 @@ def _global_allowed(module: str, name: str) -> bool:
     if module == "collections":
         return name == "OrderedDict"
     if module == "torch":
-        return name in _STORAGE_DTYPES or name in ("Size", "device") or isinstance(getattr(torch, name, None), torch.dtype)
+        return name in _STORAGE_DTYPES or name in ("Size", "device") or name in _TORCH_DTYPES
     if module in _BUILTIN_MODULES:
         return name in _SAFE_BUILTINS or name == "getattr"
     if _is_placeholder_module(module):  # a class, or (protocol >= 4) ``Class.attr`` for what 2 pickles as getattr
@@ -250,7 +253,7 @@ class RestrictedUnpickler(pickle.Unpickler):
         if module == "torch":
             if name in _STORAGE_DTYPES:
                 return _StorageType(_STORAGE_DTYPES[name])
-            return tuple if name == "Size" else str if name == "device" else getattr(torch, name)
+            return tuple if name == "Size" else str if name == "device" else _TORCH_DTYPES[name]
         if module in _BUILTIN_MODULES:
             return self._getattr if name == "getattr" else _SAFE_BUILTINS[name]
         head, _, attr = name.partition(".")
