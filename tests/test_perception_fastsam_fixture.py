@@ -135,8 +135,7 @@ def test_export_tool_from_the_fixture(tmp_path, capsys):
     assert all(torch.equal(v, ref[k]) for k, v in net.state_dict().items())
     meta = {p.key: p.value for p in onnx_load(str(tmp_path / f"{stem}.onnx")).metadata_props}
     assert meta["size"] == "s" and meta["nc"] == "1"
-    with capsys.disabled():
-        print("\n" + "\n".join(line for line in printed.splitlines() if "max |onnx - torch|" in line))
+    print("\n".join(line for line in printed.splitlines() if "max |onnx - torch|" in line))  # shown with -s
 
 
 # ------------------------------------------------------------------ FastSAM-x: saved the way ultralytics 8.0.120 saves
