@@ -331,10 +331,11 @@ class ProfileError(Exception):
     def __init__(self, file: str | os.PathLike, errors: list[tuple[str, str]]):
         self.file = str(file)
         self.errors = errors
-        super().__init__("\n".join(f"{self.file}: {p}: {r}" for p, r in errors))
+        super().__init__("\n".join(self.lines()))
 
     def lines(self) -> list[str]:
-        return [f"{self.file}: {p}: {r}" for p, r in self.errors]
+        # An error about the file as a whole (path "") reads "FILE: reason".
+        return [f"{self.file}: {p}: {r}" if p else f"{self.file}: {r}" for p, r in self.errors]
 
 
 def shipped_profiles_dir() -> Path:
@@ -375,6 +376,17 @@ def _merge(base: dict, child: dict) -> dict:
     return out
 
 
+def _says_something(path: Path, data: dict) -> None:
+    """Refuse a file that names nothing: a 0-byte file (a failed write, a full disk) or stray tables
+    would otherwise validate and fly on defaults (hover thrust, a guessed camera)."""
+    if not data:
+        raise ProfileError(path, [("", "empty profile: it must set name or extends (a failed write leaves such a file)")])
+    if "name" not in data and "extends" not in data:
+        raise ProfileError(path, [("", "neither name nor extends: say which profile this is (name = ...) or what it builds on (extends = \"indoor\")")])
+    if "name" in data and not (isinstance(data["name"], str) and data["name"].strip()):
+        raise ProfileError(path, [("name", "must be a non-empty string")])
+
+
 def _load_raw(path: Path, chain: tuple[Path, ...]) -> dict:
     rp = path.resolve()
     if rp in chain:
@@ -390,6 +402,7 @@ def _load_raw(path: Path, chain: tuple[Path, ...]) -> dict:
         raise ProfileError(path, [("<toml>", f"TOML syntax error: {e}")]) from None
     except UnicodeDecodeError as e:
         raise ProfileError(path, [("<file>", f"not UTF-8 text: {e}")]) from None
+    _says_something(path, data)
     parent = data.pop("extends", None)
     if parent is None:
         return data

@@ -110,3 +110,53 @@ def test_cli_subprocess_exit_codes(tmp_path):
     r = subprocess.run([sys.executable, "-m", "companion", "profile", "validate", "indoor", "outdoor"], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
+
+
+SAYS_NOTHING = {
+    "empty": ("", "empty profile"),
+    "blank_lines": ("\n\n   \n", "empty profile"),
+    "comments_only": ("# a profile\n# nothing else\n", "empty profile"),
+    "tables_without_name": ("[controller]\nkp_phi = 0.05\n", "neither name nor extends"),
+    "description_only": ('description = "x"\n', "neither name nor extends"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SAYS_NOTHING))
+def test_a_profile_that_says_nothing_is_refused(tmp_path, capsys, case):
+    body, reason = SAYS_NOTHING[case]
+    f = tmp_path / f"{case}.toml"
+    f.write_text(body)
+    assert main(["profile", "validate", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"{f}: {reason}"), err  # FILE: reason, no field path
+    assert main(["profile", "show", str(f)]) == 2
+    assert capsys.readouterr().err.startswith(f"{f}: {reason}")
+    with pytest.raises(ProfileError):
+        load_profile(f)
+
+
+def test_an_empty_parent_is_refused_through_extends(tmp_path, capsys):
+    (tmp_path / "base.toml").write_bytes(b"")
+    child = tmp_path / "child.toml"
+    child.write_text('extends = "base.toml"\nname = "child"\n')
+    assert main(["profile", "validate", str(child)]) == 2
+    assert f"{tmp_path / 'base.toml'}: empty profile" in capsys.readouterr().err
+
+
+def test_a_blank_name_is_refused_and_name_or_extends_alone_is_enough(tmp_path, capsys):
+    f = tmp_path / "blank.toml"
+    f.write_text('name = "  "\n')
+    assert main(["profile", "validate", str(f)]) == 2
+    assert f"{f}: name: must be a non-empty string" in capsys.readouterr().err
+    only_name, only_extends = tmp_path / "n.toml", tmp_path / "e.toml"
+    only_name.write_text('name = "mine"\n')
+    only_extends.write_text('extends = "indoor"\n')
+    assert main(["profile", "validate", str(only_name), str(only_extends)]) == 0
+
+
+def test_run_refuses_an_empty_profile_at_start_up(tmp_path):
+    f = tmp_path / "empty.toml"
+    f.write_bytes(b"")
+    r = subprocess.run([sys.executable, "-m", "companion", "run", "--profile", str(f), "--camera", "none"], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.strip() == f"{f}: empty profile: it must set name or extends (a failed write leaves such a file)", r.stderr
