@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Install companion and everything its tests need into ./.venv, from this repository's files only.
-#   bash tools/install.sh            # product + simulator + ONNX + test tools, system packages if root
+#   bash tools/install.sh            # product + simulator + ONNX + eval + test tools, system packages if root
 # Environment: PYTHON (default python3), COMPANION_NO_APT=1 to skip the Debian packages.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,7 +24,9 @@ PIP="quiet .venv/bin/python -m pip"
 # pip warns once per package about this machine's extra local indexes: keep the log readable.
 quiet() { "$@" 2>&1 | { grep -v "is ignored: it is neither a file nor a directory" || true; }; return "${PIPESTATUS[0]}"; }
 # torch==2.13.0 (CPU) is pinned in pyproject.toml: an unpinned torch would pull a CUDA build.
-$PIP install -q -e ".[dev,sim,onnx]"
+# Every extra of pyproject.toml: the README's commands use them all (eval: companion eval's progress bar);
+# tests/test_install.py keeps this list equal to pyproject's.
+$PIP install -q -e ".[dev,sim,onnx,eval]"
 
 # CSRT / KCF (peers of `companion eval`) live only in opencv-contrib, which installs the same cv2
 # package as opencv-python-headless: make contrib, at the same version, the one cv2 of this venv.
