@@ -44,14 +44,22 @@ def test_companion_and_ablation_run_end_to_end(tmp_path):
 
     torch.set_num_threads(1)
     rc = main(["eval", "--dataset", str(SOT), "--sequences", "Crossing", "--trackers", "companion,mil",
-               "--max-frames", "8", "--ablation", "--render", "--out", str(tmp_path), "--no-progress"])
+               "--max-frames", "8", "--init", "box,click", "--ablation", "--render", "--out", str(tmp_path),
+               "--no-progress"])
     assert rc == 0
     m = json.loads((tmp_path / "metrics.json").read_text())
     names = set(m["mean"])
-    assert {"companion", "mil", "companion(3,0,0)", "companion(3,3,4)", "companion+cap"} <= names
+    assert {"companion", "companion-click", "mil", "companion(3,0,0)", "companion(3,3,4)", "companion+cap"} <= names
     for t, row in m["mean"].items():
         assert 0.0 <= row["success_auc"] <= 1.0 and row["frames"] == 8, t
-    assert "Ablation" in (tmp_path / "summary.md").read_text()
+        assert 0.0 <= row["false_tracking"] <= 1.0, t
+        assert row["lost_recall"] is None or 0.0 <= row["lost_recall"] <= 1.0, t
+    # box start (the peers' protocol): its first frame is the annotated box itself
+    first = m["sequences"]["Crossing"]["companion"]["boxes"][0]
+    gt0 = m["sequences"]["Crossing"]["mil"]["boxes"][0]
+    assert max(abs(a - b) for a, b in zip(first, gt0)) < 1e-6
+    text = (tmp_path / "summary.md").read_text()
+    assert "Ablation" in text and "companion-click" in text and "false_tracking" in text
     assert (tmp_path / "render" / "Crossing.mp4").stat().st_size > 0
 
 
@@ -60,3 +68,5 @@ def test_bad_dataset_is_a_clear_error(tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
     assert main(["eval", "--dataset", str(tmp_path), "--trackers", "mil", "--out", str(tmp_path)]) == 2
     assert main(["eval", "--dataset", str(tmp_path), "--trackers", "bogus", "--out", str(tmp_path)]) == 2
+    assert main(["eval", "--dataset", str(tmp_path), "--trackers", "mil", "--init", "tap", "--out", str(tmp_path)]) == 2
+    assert "--init" in capsys.readouterr().err

@@ -43,6 +43,28 @@ def test_nan_annotation_rows_are_left_out():
     assert m["mean_iou"] == 1.0
 
 
+def test_false_tracking_and_lost_recall():
+    """Reported-as-tracked frames off the target are false tracking; frames where the target is
+    not there (IoU < 0.1, or NaN: out of view) should be reported as coasting / lost."""
+    gt = np.array([[0, 0, 10, 10]] * 4 + [[np.nan] * 4] * 2, float)
+    pred = np.array([[0, 0, 10, 10], [50, 50, 10, 10], [50, 50, 10, 10], [0, 0, 10, 10],
+                     [50, 50, 10, 10], [50, 50, 10, 10]], float)
+    reported = np.array([True, True, False, True, True, False])
+    m = sequence_metrics(pred, gt, reported=reported)
+    assert m["false_tracking"] == 1 / 4  # of the 4 scored frames, frame 1 is tracked and off the target
+    assert m["off_target_frames"] == 4  # frames 1, 2 (IoU 0) and 4, 5 (NaN)
+    assert m["lost_recall"] == 2 / 4  # frames 2 and 5 are reported as not tracking
+    assert m["mean_iou"] == 0.5  # the NaN rows stay out of the box metrics
+    # a peer: reported = it returned a box (not failed)
+    p = sequence_metrics(pred, gt, failed=~reported)
+    assert p["false_tracking"] == m["false_tracking"] and p["lost_recall"] == m["lost_recall"]
+    # nothing off the target: lost_recall undefined, left out of the mean
+    ok = sequence_metrics(gt[:4], gt[:4])
+    assert ok["false_tracking"] == 0.0 and ok["lost_recall"] is None
+    mm = mean_metrics([m, ok])
+    assert mm["lost_recall"] == 0.5 and mm["false_tracking"] == 1 / 8
+
+
 def test_tracked_share():
     assert tracked_share(np.array([1.0] * 10)) == 1.0
     ious = np.array([0.5] * 20 + [0.0] * 10 + [0.5] * 10)

@@ -1,9 +1,12 @@
-"""`companion eval --dataset DIR [--trackers companion,csrt,...] [--ablation] [--detector-cap] [--out DIR]`.
+"""`companion eval --dataset DIR [--trackers companion,csrt,...] [--init box|click|box,click] [--ablation] [--detector-cap] [--out DIR]`.
 
 Runs the trackers over every annotated sequence in DIR (OTB or UAV123 layout) on the same decoded
 frames and writes ``metrics.json``, ``summary.md``, ``success.png`` and ``precision.png`` (and
 ``render/<seq>.mp4`` with ``--render``).  Protocol: ``shared/data/sot/README.md`` (see
-companion/eval/runner.py).  Real sequences carry no gyro: the companion EKF predicts without it.
+companion/eval/runner.py).  ``--init``: companion starts from the first annotated box (``box``,
+the default: the OTB / UAV123 protocol every peer follows; row ``companion``) and / or from a click
+at its centre (``click``, as the product starts; row ``companion-click``).  The ablation rows use
+the first ``--init`` listed.  Real sequences carry no gyro: the companion EKF predicts without it.
 """
 
 from __future__ import annotations
@@ -23,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="benchmark the tracker and OpenCV peers on annotated video")
     p.add_argument("--dataset", required=True, metavar="DIR", help="OTB (seq/img + groundtruth_rect.txt) or UAV123 layout")
     p.add_argument("--trackers", default=ALL_TRACKERS, help=f"comma-separated (default {ALL_TRACKERS})")
+    p.add_argument("--init", default="box", metavar="box|click|box,click",
+                   help="companion's start: the first annotated box (box, default; as the peers) and/or a click at its "
+                        "centre (click; row companion-click); ablation rows use the first")
     p.add_argument("--ablation", action="store_true",
                    help="also rerun companion with (λ_IOU, λ_EKF, λ_MAP) = (3,0,0) (3,3,0) (3,0,4) (3,3,4), "
                         "the template layer off, and the detector cap")
@@ -87,24 +93,39 @@ def _parse_set(items: list[str]) -> dict:
     return out
 
 
-def build_specs(trackers: list[str], ablation: bool, cap: bool, base_weights=None):
+INIT_LABEL = {"box": "companion", "click": "companion-click"}
+
+
+def parse_inits(text: str) -> list[str]:
+    inits = [t.strip() for t in str(text).split(",") if t.strip()]
+    bad = [t for t in inits if t not in INIT_LABEL]
+    if not inits or bad or len(set(inits)) != len(inits):
+        raise ValueError(f"--init {text!r}: expected box, click or box,click")
+    return inits
+
+
+def build_specs(trackers: list[str], ablation: bool, cap: bool, base_weights=None, inits=("box",)):
     from companion.eval.runner import TrackerSpec
 
     specs = []
+    first = inits[0]
     for t in trackers:
-        specs.append(TrackerSpec(t, "companion" if t == "companion" else t))
+        if t == "companion":
+            specs += [TrackerSpec(INIT_LABEL[i], "companion", init=i) for i in inits]
+        else:
+            specs.append(TrackerSpec(t, t))
     if ablation:
         for li, le, lm in PAPER_WEIGHTS:
             # the row's lambda_ekf holds on gyro-less video too (not the profile's lambda_ekf_no_gyro)
             o = {"tracker.lambda_iou": float(li), "tracker.lambda_ekf": float(le), "tracker.lambda_map": float(lm),
                  "tracker.lambda_ekf_no_gyro": float(le), **TEMPLATE_OFF}
-            specs.append(TrackerSpec(f"companion({li},{le},{lm})", "companion", o))
+            specs.append(TrackerSpec(f"companion({li},{le},{lm})", "companion", o, init=first))
         # (3,3,4) with the template off is also "companion with its extra layer switched off"
         # for the shipped weights; any other profile weights get their own template-off run.
         if base_weights is not None and tuple(base_weights) != (3.0, 3.0, 4.0):
-            specs.append(TrackerSpec("companion-template", "companion", dict(TEMPLATE_OFF)))
+            specs.append(TrackerSpec("companion-template", "companion", dict(TEMPLATE_OFF), init=first))
     if ablation or cap:
-        specs.append(TrackerSpec("companion+cap", "companion", {}, inject_truth=True))
+        specs.append(TrackerSpec("companion+cap", "companion", {}, inject_truth=True, init=first))
     return specs
 
 
@@ -120,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         base = load_profile(args.profile)
+        inits = parse_inits(args.init)
         overrides = _parse_set(args.set)
         if overrides:
             base = base.with_overrides(overrides)
@@ -142,13 +164,18 @@ def run(args: argparse.Namespace) -> int:
              + ("" if base.tracker.lambda_ekf_no_gyro is None else
                 f" and scores with lambda_ekf = tracker.lambda_ekf_no_gyro = {base.tracker.lambda_ekf_no_gyro:g}"
                 " (ablation rows: their own lambda_ekf)"),
-             "companion starts from a click at the first annotated box's centre (its first box comes from the detector); "
-             "peers from the first annotated box"]
+             "peers start from the first annotated box; companion " + " and ".join(
+                 {"box": "from it too (row companion)",
+                  "click": "from a click at its centre (row companion-click: its first box is the click start's)"}[i]
+                 for i in inits) + (f"; ablation rows: --init {inits[0]}" if args.ablation or args.detector_cap else ""),
+             "false_tracking: share of the scored frames reported as tracked with IoU < 0.1; lost_recall: of the frames "
+             "with IoU < 0.1 or no annotation (out of view), the share reported as coasting / lost (mean over the "
+             "sequences that have one)"]
     if "nanotrack" in names and not args.nanotrack_dir:
         names.remove("nanotrack")
         notes.append("nanotrack skipped: no --nanotrack-dir")
     t = base.tracker
-    specs = build_specs(names, args.ablation, args.detector_cap, (t.lambda_iou, t.lambda_ekf, t.lambda_map))
+    specs = build_specs(names, args.ablation, args.detector_cap, (t.lambda_iou, t.lambda_ekf, t.lambda_map), inits)
     peers = {}
     for sp in specs:
         if sp.kind != "companion":
@@ -197,7 +224,7 @@ def run(args: argparse.Namespace) -> int:
                 bar.set_description(f"{seq.name}:{sp.label}")
                 if sp.kind == "companion":
                     prof = base.with_overrides(sp.overrides) if sp.overrides else base
-                    adapter = CompanionAdapter(prof, perception, inject_truth=sp.inject_truth)
+                    adapter = CompanionAdapter(prof, perception, inject_truth=sp.inject_truth, init=sp.init)
                     try:
                         per[sp.label] = run_tracker_on_sequence(adapter, seq, images, decode_s, bar)
                     finally:

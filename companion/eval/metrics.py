@@ -10,7 +10,14 @@ last reported position (for precision).  All frames count, the first included.
 * Tracked (paper: share of the video tracked until its end): the share of frames before the first
   run of ``lost_run`` consecutive frames with IoU 0 (1.0 when there is none);
 * fps: frames / tracker time (decoding excluded), and with decoding.
-Frames without annotation (NaN) are left out of every metric.
+Frames without annotation (NaN: the target is out of view, UAV123 toolkit) are left out of every
+metric above.  Two metrics of the tracker's *state* (issue 13, "honest state"), from ``reported``
+(per frame: the tracker said it is tracking; a peer whenever it returns a box, companion only in
+TRACKING, not while COASTING):
+
+* false_tracking: share of the scored frames reported as tracked with IoU < 0.1;
+* lost_recall: of the frames where the target is not there (IoU < 0.1, NaN-annotated frames
+  included), the share NOT reported as tracked (coasting / lost); None when there is no such frame.
 """
 
 from __future__ import annotations
@@ -67,14 +74,31 @@ def tracked_share(ious: np.ndarray, lost_run: int = 10) -> float:
     return 1.0
 
 
+OFF_TARGET_IOU = 0.1  # below this IoU a reported box is not on the target (false_tracking, lost_recall)
+
+
+def state_metrics(all_ious: np.ndarray, keep: np.ndarray, reported: np.ndarray) -> dict:
+    """false_tracking, lost_recall (see the module docstring) and the frame counts behind them."""
+    rep = np.asarray(reported, bool)
+    off = ~np.asarray(keep, bool) | (np.asarray(all_ious, float) < OFF_TARGET_IOU)
+    n_scored = int(np.count_nonzero(keep))
+    false_n = int(np.count_nonzero(rep & off & keep))
+    n_off = int(np.count_nonzero(off))
+    return {"false_tracking": false_n / n_scored if n_scored else 0.0,
+            "lost_recall": float(np.count_nonzero(off & ~rep)) / n_off if n_off else None,
+            "off_target_frames": n_off}
+
+
 def sequence_metrics(pred_xywh, gt_xywh, failed=None, track_s: float = 0.0, decode_s: float = 0.0,
-                     lost_run: int = 10) -> dict:
-    """Metrics of one tracker on one sequence -> a dict (curves included, as lists)."""
+                     lost_run: int = 10, reported=None) -> dict:
+    """Metrics of one tracker on one sequence -> a dict (curves included, as lists).  ``reported``
+    (per frame, bool): the tracker said it is tracking (default: not ``failed``)."""
     p = np.asarray(pred_xywh, float).reshape(-1, 4)
     g = np.asarray(gt_xywh, float).reshape(-1, 4)
     keep = np.all(np.isfinite(g), axis=1)
     fl = np.zeros(len(p), bool) if failed is None else np.asarray(failed, bool)
-    ious = frame_ious(p, g, fl)[keep]
+    all_ious = frame_ious(p, g, fl)
+    ious = all_ious[keep]
     errs = centre_errors(p, g)[keep]
     succ = success_curve(ious)
     prec = precision_curve(errs)
@@ -90,6 +114,7 @@ def sequence_metrics(pred_xywh, gt_xywh, failed=None, track_s: float = 0.0, deco
         "fps_incl_decode": float(n / (track_s + decode_s)) if track_s + decode_s > 0 else 0.0,
         "success_curve": [float(x) for x in succ],
         "precision_curve": [float(x) for x in prec],
+        **state_metrics(all_ious, keep, ~fl if reported is None else reported),
     }
 
 
@@ -101,6 +126,9 @@ def mean_metrics(per_seq: list[dict]) -> dict:
     if not per_seq:
         return {}
     out = {k: float(np.mean([m[k] for m in per_seq])) for k in SCALAR_KEYS}
+    out["false_tracking"] = float(np.mean([m.get("false_tracking", 0.0) for m in per_seq]))
+    lr = [m["lost_recall"] for m in per_seq if m.get("lost_recall") is not None]
+    out["lost_recall"] = float(np.mean(lr)) if lr else None  # over the sequences with an off-target frame
     out["frames"] = int(sum(m["frames"] for m in per_seq))
     out["sequences"] = len(per_seq)
     out["success_curve"] = [float(x) for x in np.mean([m["success_curve"] for m in per_seq], axis=0)]

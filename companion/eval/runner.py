@@ -1,9 +1,12 @@
 """One evaluation run: every tracker on every sequence, on the same decoded frames.
 
 Protocol (``shared/data/sot/README.md``): each tracker starts from the first annotated box
-(0-based pixels); ``companion`` starts from a click at that box's centre (``select_point`` on the
-first frame's detections, so its first box comes from the detector).  A failure (peer: update()
-says so; companion: LOST / IDLE) is the empty box (x, y, 0, 0) at the last reported corner.
+(0-based pixels, the OTB / UAV123 protocol); ``companion`` does too with ``init="box"``
+(``select_box``), or with ``init="click"`` from a click at that box's centre (``select_point`` on
+the first frame, as the product starts).  A failure (peer: update() says so; companion: LOST /
+IDLE) is the empty box (x, y, 0, 0) at the last reported corner.  A frame is *reported as tracked*
+when a peer returns a box, and when companion is TRACKING (its COASTING prediction is scored as a
+box but reported as not tracked): the false_tracking / lost_recall metrics.
 Real sequences have no gyro: the companion EKF predicts without rate input.
 """
 
@@ -27,6 +30,7 @@ class TrackerSpec:
     kind: str  # "companion" or a peer name
     overrides: dict = field(default_factory=dict)  # dotted profile overrides (companion)
     inject_truth: bool = False  # detector cap: the annotated box is added to the proposals
+    init: str = "box"  # companion: "box" (the first annotated box) or "click" (its centre)
 
 
 class _TruthInjector:
@@ -126,7 +130,7 @@ class CachingDetector:
 class CompanionAdapter:
     """The product pipeline (perception + Tracker) behind the peers' init / track interface."""
 
-    def __init__(self, profile, perception, inject_truth: bool = False):
+    def __init__(self, profile, perception, inject_truth: bool = False, init: str = "box"):
         from companion.tracking import Tracker
         from companion.tracking.template import build_template_layer
 
@@ -140,6 +144,9 @@ class CompanionAdapter:
             self.injector = _TruthInjector(det)
             perception.detector = self.injector
         self.tracker = Tracker(profile.tracker, None, refiner=build_template_layer(profile.tracker))
+        if init not in ("box", "click"):
+            raise ValueError(f"init must be 'box' or 'click', not {init!r}")
+        self.init_mode = init
         self.seq = 0
         self.states: list[str] = []
 
@@ -158,7 +165,10 @@ class CompanionAdapter:
         self.seq = 0
         det = self._process(image, t_s, truth if truth is not None else box_xywh, None)
         c = np.asarray(box_xywh, float)
-        est = self.tracker.select_point(det, c[0] + c[2] / 2, c[1] + c[3] / 2, image_bgr=image)
+        if self.init_mode == "box":
+            est = self.tracker.select_box(c, det, image_bgr=image)
+        else:
+            est = self.tracker.select_point(det, c[0] + c[2] / 2, c[1] + c[3] / 2, image_bgr=image)
         self.states.append(est.state.value)
         if est.state == TrackState.IDLE:
             return None
@@ -204,11 +214,15 @@ def run_tracker_on_sequence(adapter, seq: Sequence, images: list[np.ndarray], de
             last = np.asarray(b, float)
         if progress is not None:
             progress.update(1)
-    m = sequence_metrics(preds, seq.gt_xywh, failed, track_s=t_track, decode_s=decode_s)
+    reported = ~failed
+    if isinstance(adapter, CompanionAdapter):
+        reported = np.array([s == TrackState.TRACKING.value for s in adapter.states[-n:]], bool)
+    m = sequence_metrics(preds, seq.gt_xywh, failed, track_s=t_track, decode_s=decode_s, reported=reported)
     m["boxes"] = preds.tolist()
     m["failed"] = failed.astype(int).tolist()
     if isinstance(adapter, CompanionAdapter):
         m["states"] = {s: adapter.states.count(s) for s in set(adapter.states)}
+        m["reported"] = reported.astype(int).tolist()
     return m
 
 
