@@ -8,7 +8,7 @@ Floors, bottom up (a package's sub-floors order its insides the same way)::
     2  io
     3  app  pipeline
     4  operator
-    5  sim: world < vehicle < px4 < render, report, plots < drivers
+    5  sim: world < vehicle < px4 < render, report, plots, campaign < drivers
     6  eval
     7  commands cli __main__
 """
@@ -32,7 +32,7 @@ FLOORS = {
     "companion.commands": 7, "companion.cli": 7, "companion.__main__": 7,
 }
 SUB_FLOORS = {
-    "companion.sim": {"world": 0, "vehicle": 1, "px4": 2, "render": 3, "report": 3, "plots": 3, "drivers": 4},
+    "companion.sim": {"world": 0, "vehicle": 1, "px4": 2, "render": 3, "report": 3, "plots": 3, "campaign": 3, "drivers": 4},
     "companion.app": {"state": 0, "signals": 0, "core": 1, "watchdog": 2, "perception_worker": 1, "flight": 2,
                       "ticker": 0, "supervisor": 3},
 }

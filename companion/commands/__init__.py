@@ -4,4 +4,4 @@ A module's ``register`` adds its parser and sets ``func`` (``args -> exit code``
 (torch, cv2, mavsdk) happen inside ``func``, so ``companion --help`` stays fast.
 """
 
-COMMANDS = ("run", "sim", "eval", "replay", "bench", "profile", "prompt", "release")
+COMMANDS = ("run", "sim", "campaign", "eval", "replay", "bench", "profile", "prompt", "release")
