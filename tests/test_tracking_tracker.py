@@ -144,3 +144,24 @@ def test_predict_at_imu_rate_is_gyro_compensated():
         est = tr.predict(0.01 * i, np.array([0.0, 0.0, 0.5]))  # yaw right: the scene moves left
     assert est.box_xywh_px[0] < 300.0 - 50.0
     assert est.state == TrackState.TRACKING
+
+
+def test_click_inside_a_tiny_far_target_starts_on_it():
+    """A click inside an 8x8 px target in a 1280x720 frame starts on that target (the click start's
+    native local search), not on the proposal whose centre is nearest the click."""
+    import cv2
+
+    rng = np.random.default_rng(7)
+    img = cv2.GaussianBlur(np.clip(rng.normal(110, 12, (720, 1280, 3)), 0, 255).astype(np.uint8), (5, 5), 0)
+    target = np.array([803.0, 411.0, 8.0, 8.0])
+    img[411:419, 803:811] = (30, 40, 190)
+    # the frame's proposals (found at a reduced scale): the target is not among them; the nearest
+    # centre is a box of ground just beside it, and a large region holds it off-centre
+    boxes = [[812, 400, 30, 30], [600, 300, 400, 300], [100, 100, 50, 50]]
+    tr = Tracker(TrackerConfig(), None)
+    est = tr.select_point(_dets(0.0, 0, boxes, size=(1280, 720)), 807.0, 415.0, image_bgr=img)
+    assert est.state == TrackState.TRACKING
+    b = est.box_xywh_px
+    assert b[0] <= 807.0 <= b[0] + b[2] and b[1] <= 415.0 <= b[1] + b[3]
+    ix = max(0.0, min(b[0] + b[2], 811) - max(b[0], 803)) * max(0.0, min(b[1] + b[3], 419) - max(b[1], 411))
+    assert ix / (b[2] * b[3] + 64 - ix) >= 0.5, b

@@ -40,6 +40,7 @@ import numpy as np
 
 from companion.frames import PinholeCamera
 from companion.messages import Detections, TargetEstimate, TrackState
+from companion.tracking.click import click_start
 from companion.tracking.ekf import BoxEkf
 from companion.tracking.memory import AppearanceMemory
 from companion.tracking.scoring import centre_gate, combined_scores, iou_one_to_many, valid_boxes
@@ -164,29 +165,30 @@ class Tracker:
 
     # ------------------------------------------------------------------ protocol
     def select_point(self, detections: Detections, x_px: float, y_px: float, image_bgr=None) -> TargetEstimate:
-        """Start on the box whose centre is nearest the point (IDLE if none / point outside)."""
+        """Start on the object under the point (:func:`companion.tracking.click.click_start`: a
+        proposal that contains it at a plausible scale, else a native-resolution local search of
+        ``image_bgr``; the box contains the click).  IDLE if the point is outside / nothing found."""
         with self._pix_lock:
+            # the click search is pixel work (local proposals at native resolution): state lock free
+            start = click_start(image_bgr, detections, x_px, y_px)
             with self._lock:
-                est, box, gen = self._select_point(detections, x_px, y_px)
+                est, box, gen = self._select_point(detections, start)
                 self._hook("select_point", est, detections=detections, x_px=x_px, y_px=y_px, img=image_bgr is not None)
             self._start_refiner(image_bgr, box, gen)
             return est
 
-    def _select_point(self, detections, x_px, y_px):
+    def _select_point(self, detections, start):
         self._reset()
         t = float(detections.t_s)
-        w, h = detections.image_size_wh_px
-        if not (math.isfinite(x_px) and math.isfinite(y_px)) or not (0 <= x_px < w and 0 <= y_px < h):
+        box = _box_or_none(start.box_xywh_px)
+        if box is None:
             return self._estimate(t), None, self._gen
-        boxes = np.asarray(detections.boxes_xywh_px, dtype=float).reshape(-1, 4)
-        ok = valid_boxes(boxes)
-        if not ok.any():
-            return self._estimate(t), None, self._gen
-        c = boxes[:, :2] + 0.5 * boxes[:, 2:]
-        d = np.where(ok, np.hypot(c[:, 0] - x_px, c[:, 1] - y_px), np.inf)
-        i = int(np.argmin(d))
-        feat = detections.features[i] if detections.features is not None else None
-        box = boxes[i].copy()
+        i = start.detection_index
+        feats = detections.features
+        if i >= 0 and feats is not None and i < len(feats):
+            feat = feats[i]
+        else:  # a box of the local search: the appearance of the detection that covers it, if any
+            feat = self._feature_for(box, detections)
         return self._start(box, t, feat, detections.frame_seq), box, self._gen
 
     def select_box(self, box_xywh_px: np.ndarray, detections: Detections | None = None, image_bgr=None) -> TargetEstimate:
@@ -204,19 +206,25 @@ class Tracker:
         t = float(detections.t_s) if detections is not None else 0.0
         if box is None:
             return self._estimate(t), None, self._gen
+        seq = -1 if detections is None else detections.frame_seq
+        return self._start(box, t, self._feature_for(box, detections), seq), box, self._gen
+
+    @staticmethod
+    def _feature_for(box, detections):
+        """The start appearance of ``box``: the best-overlapping detection's feature (IoU >= 0.3),
+        or the masked re-feed's when its mask box is this box."""
         feat = None
-        seq = -1
-        if detections is not None:
-            seq = detections.frame_seq
-            if detections.features is not None and len(detections):
-                ious = iou_one_to_many(box, detections.boxes_xywh_px)
-                j = int(np.argmax(ious))
-                if ious[j] >= 0.3:
-                    feat = detections.features[j]
-            if detections.target_feature is not None and _box_or_none(detections.mask_box_xywh_px) is not None:
-                if iou_one_to_many(box, detections.mask_box_xywh_px)[0] >= 0.5:
-                    feat = detections.target_feature
-        return self._start(box, t, feat, seq), box, self._gen
+        if detections is None:
+            return None
+        if detections.features is not None and len(detections):
+            ious = iou_one_to_many(box, detections.boxes_xywh_px)
+            j = int(np.argmax(ious))
+            if ious[j] >= 0.3:
+                feat = detections.features[j]
+        if detections.target_feature is not None and _box_or_none(detections.mask_box_xywh_px) is not None:
+            if iou_one_to_many(box, detections.mask_box_xywh_px)[0] >= 0.5:
+                feat = detections.target_feature
+        return feat
 
     def _hook(self, op: str, est: TargetEstimate, **args) -> None:
         if self.call_hook is not None:
