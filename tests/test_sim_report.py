@@ -47,3 +47,60 @@ def test_build_report_from_logs(tmp_path):
     assert rep["tracked_fraction"] == pytest.approx(0.5, abs=0.05)
     assert rep["distance_m_initial"] == pytest.approx((81 + 0.36) ** 0.5, abs=0.01)
     assert not rep["collided"] and rep["frames_processed"] == 50
+
+
+def _logs(tmp_path, truth_of_frame, n=60):
+    px4, truth = tmp_path / "px4.jsonl", tmp_path / "truth.jsonl"
+    px4.write_text(json.dumps({"kind": "start", "t_s": 0.0, "mode": "OFFBOARD"}) + "\n")
+    tr = []
+    for i in range(n):
+        t = 1.0 + 0.1 * i
+        tr.append({"kind": "truth", "t_s": t, "mode": "OFFBOARD", "pos": [0, 0, -1.5], "vel": [0, 0, 0],
+                   "crashed": False, "target_pos": [10, 0, -0.9], "target_speed": 0.0, "collision": None})
+        tr.append({"kind": "frame", "seq": i, "t_s": t, "truth": truth_of_frame(i)})
+    truth.write_text("\n".join(json.dumps(r) for r in tr) + "\n")
+    return px4, truth
+
+
+def _report(px4, truth, rec):
+    return build_report(scenario="occlusion", profile="outdoor", seed=1, px4_log=px4, truth_log=truth, rec=rec,
+                        camera_wh=(960, 544), principal_px=(480.0, 272.0), perception="pipeline", wall_time_s=1.0,
+                        app_end_state="DONE")
+
+
+def test_false_tracking_and_reacquisition(tmp_path):
+    """Frames 20-29 hidden; the app keeps 'tracking' a box elsewhere on 20-24 (false tracking: hidden
+    counts as IoU 0; so does a box far from the true one on 40-41), coasts on 25-32, and is tracking
+    the target again from frame 33: re-acquired 0.3 s after its reappearance at frame 30."""
+    box, far = [100, 100, 20, 40], [600, 300, 20, 40]
+    vis = lambda i: None if 20 <= i < 30 else box  # noqa: E731
+    px4, truth = _logs(tmp_path, vis)
+    rec = FlightRecord(prompt_t_s=0.5, engaged_t_s=1.0, end_t_s=6.9)
+    rec.processed = [(1.0 + 0.1 * i, i, vis(i), 3) for i in range(60)]
+
+    def est(i):
+        if 20 <= i < 25 or i in (40, 41):
+            return "tracking", far
+        return ("coasting", far) if 25 <= i < 33 else ("tracking", box)
+
+    rec.estimates = [(1.0 + 0.1 * i, *est(i), i) for i in range(60)]
+    rep = _report(px4, truth, rec)
+    assert rep["false_tracking_fraction"] == pytest.approx(7 / 60, abs=1e-4)
+    assert rep["reacquisitions"] == [{"t_s": pytest.approx(3.0), "after_s": pytest.approx(0.3)}]
+    assert rep["reacquired_after_s"] == pytest.approx(0.3)
+
+
+def test_reacquisition_never_and_none(tmp_path):
+    box = [100, 100, 20, 40]
+    vis = lambda i: None if 20 <= i < 30 else box  # noqa: E731
+    px4, truth = _logs(tmp_path, vis)
+    rec = FlightRecord(prompt_t_s=0.5, engaged_t_s=1.0, end_t_s=6.9)
+    rec.processed = [(1.0 + 0.1 * i, i, vis(i), 3) for i in range(60)]
+    rec.estimates = [(1.0 + 0.1 * i, "tracking" if i < 20 else "lost", box, i) for i in range(60)]
+    rep = _report(px4, truth, rec)
+    assert rep["reacquisitions"][0]["after_s"] is None  # never: counted until the window's end
+    assert rep["reacquired_after_s"] == pytest.approx(6.9 - 4.0)
+    assert rep["false_tracking_fraction"] == 0.0
+    px4, truth = _logs(tmp_path, lambda i: box)  # always in view: nothing to re-acquire
+    rep = _report(px4, truth, rec)
+    assert rep["reacquired_after_s"] is None and rep["reacquisitions"] == []

@@ -98,6 +98,52 @@ def offboard_fraction(modes: list[dict], start_mode: str, t0: float, t1: float) 
     return on / (t1 - t0)
 
 
+FALSE_TRACKING_IOU = 0.1  # a TRACKING box with less overlap than this with the true box follows something else
+REAPPEAR_GAP_S = 0.1  # the target out of sight (no true box) at least this long, then back: an occlusion
+
+
+def false_tracking_fraction(rec: FlightRecord, est_by_seq: dict, inwin) -> float:
+    """Share of the flight's processed frames where the app reported TRACKING while its box's IoU
+    with the true box was < 0.1 (no true box -- hidden, out of view -- counts as IoU 0)."""
+    n = bad = 0
+    for (t, seq, tb, _n) in rec.processed:
+        if not inwin(t):
+            continue
+        n += 1
+        e = est_by_seq.get(seq)
+        if e is not None and e[1] == "tracking" and (tb is None or iou(e[2], tb) < FALSE_TRACKING_IOU):
+            bad += 1
+    return bad / n if n else 0.0
+
+
+def reacquisitions(wframes: list[dict], rec: FlightRecord, est_by_seq: dict, t1: float) -> list[dict]:
+    """Every reappearance of the target in the flight window (its true box back after at least
+    REAPPEAR_GAP_S without one) and how long after it the app was TRACKING on it (a processed frame
+    with state tracking and IoU >= 0.1 with the true box): ``{"t_s", "after_s"}``, ``after_s`` None
+    when that never happened before the window's end ``t1``."""
+    events, t_gone, seen = [], None, False
+    for r in wframes:
+        if r["truth"] is None:
+            if seen and t_gone is None:
+                t_gone = r["t_s"]
+            continue
+        if t_gone is not None and r["t_s"] - t_gone >= REAPPEAR_GAP_S:
+            events.append(r["t_s"])
+        t_gone, seen = None, True
+    out = []
+    for te in events:
+        after = None
+        for (t, seq, tb, _n) in rec.processed:
+            if t < te or t > t1 or tb is None:
+                continue
+            e = est_by_seq.get(seq)
+            if e is not None and e[1] == "tracking" and iou(e[2], tb) >= FALSE_TRACKING_IOU:
+                after = t - te
+                break
+        out.append({"t_s": round(float(te), 3), "after_s": None if after is None else round(float(after), 3)})
+    return out
+
+
 def build_report(*, scenario: str, profile: str, seed: int, px4_log, truth_log, rec: FlightRecord,
                  camera_wh: tuple[int, int], principal_px: tuple[float, float], perception: str,
                  wall_time_s: float, app_end_state: str, extra: dict | None = None) -> dict:
@@ -138,6 +184,9 @@ def build_report(*, scenario: str, profile: str, seed: int, px4_log, truth_log, 
         v = iou(e[2], tb) if e is not None and e[1] in ("tracking", "coasting") else 0.0
         ious.append(v)
         tracked.append(v > 0.0)
+    reacq = reacquisitions(wframes, rec, est_by_seq, t1)
+    # the worst one; a reappearance never re-acquired counts until the end of the flight
+    reacq_s = max(((e["after_s"] if e["after_s"] is not None else t1 - e["t_s"]) for e in reacq), default=None)
     last_mode = modes[-1]["to"] if modes else start.get("mode", "?")
     stats = [r for r in truth if r.get("kind") == "render_stats"]
     rep = {
@@ -151,6 +200,9 @@ def build_report(*, scenario: str, profile: str, seed: int, px4_log, truth_log, 
         "target_in_view_fraction": round(float(np.mean(in_view)), 4) if in_view else 0.0,
         "tracked_fraction": round(float(np.mean(tracked)), 4) if tracked else 0.0,
         "mean_iou": round(float(np.mean(ious)), 4) if ious else 0.0,
+        "false_tracking_fraction": round(false_tracking_fraction(rec, est_by_seq, inwin), 4),
+        "reacquired_after_s": None if reacq_s is None else round(float(reacq_s), 3),
+        "reacquisitions": [{"t_s": round(e["t_s"] - t0, 3), "after_s": e["after_s"]} for e in reacq],
         "image_error_px_median": round(float(np.median(err)), 2) if err else None,
         "distance_m_initial": round(float(dist[0]), 3) if len(dist) else None,
         "distance_m_final": round(float(dist[-1]), 3) if len(dist) else None,
