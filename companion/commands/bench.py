@@ -84,6 +84,88 @@ def _frame_image():
     return img, "synthetic rectangles", np.array([400, 200, 80, 120], np.float32)
 
 
+def _sequence(n: int = 60):
+    """The first ``n`` frames of sot/person11 resized to 960x544 and its first annotated box there,
+    or None without the shared data."""
+    from pathlib import Path
+
+    import cv2
+    import numpy as np
+
+    root = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "sot" / "person11"
+    try:
+        files = sorted((root / "img").iterdir())[:n]
+        box = np.loadtxt(root / "groundtruth_rect.txt", delimiter=",", max_rows=1)
+    except OSError:
+        return None
+    imgs = [cv2.imread(str(f)) for f in files]
+    if not imgs or any(im is None for im in imgs):
+        return None
+    sx, sy = 960 / imgs[0].shape[1], 544 / imgs[0].shape[0]
+    imgs = [cv2.resize(im, (960, 544), interpolation=cv2.INTER_AREA) for im in imgs]
+    return imgs, np.array([box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy], np.float32), \
+        f"sot/person11 frames 1-{len(imgs)} resized to 960x544"
+
+
+def _tracking_loop(prof, perc, seconds: float) -> dict:
+    """The app's per-frame tracking path: ``tracker.mask_box()`` -> ``perception.process(frame, mask)``
+    -> ``tracker.update(detections, image_bgr=frame)``, over a real sequence (restarted from its
+    first annotated box at each pass), timed per frame and per stage (ms, medians)."""
+    import numpy as np
+
+    from companion.frames import PinholeCamera
+    from companion.messages import Frame
+    from companion.tracking import Tracker
+
+    seq = _sequence()
+    if seq is None:
+        img, desc, box = _frame_image()
+        imgs, desc = [img] * 30, desc + " (repeated)"
+    else:
+        imgs, box, desc = seq
+    trk = Tracker(prof.tracker, PinholeCamera.from_config(prof.camera))
+    rows = []
+    i, n_warm = len(imgs), 5
+    t_end = None
+    while t_end is None or time.perf_counter() < t_end or len(rows) < len(imgs):
+        if i >= len(imgs):
+            d = perc.process(Frame(t_s=0.0, seq=0, image_bgr=imgs[0]))
+            trk.select_box(box, d, image_bgr=imgs[0])
+            i = 1
+        frame = Frame(t_s=i / 30.0, seq=i, image_bgr=imgs[i])
+        t0 = time.perf_counter()
+        d = perc.process(frame, trk.mask_box())
+        t1 = time.perf_counter()
+        est = trk.update(d, image_bgr=imgs[i])
+        t2 = time.perf_counter()
+        i += 1
+        if n_warm > 0:
+            n_warm -= 1
+            if n_warm == 0:
+                t_end = time.perf_counter() + seconds
+            continue
+        rows.append({**perc.last_stages, "tracker_update_s": t2 - t1, "frame_s": t2 - t0,
+                     "tracking": float(est.state.value == "tracking")})
+        if len(rows) >= 3000:
+            break
+    ms = np.array([r["frame_s"] for r in rows]) * 1000
+    med = float(np.median(ms))
+
+    def stages(sel):
+        keys = sorted({k for r in sel for k in r if k.endswith("_s") and k != "frame_s"})
+        return {k[:-2] + "_ms": round(1000 * float(np.median([r[k] for r in sel if k in r])), 2) for k in keys}
+
+    full = [r for r in rows if r.get("full_search")]
+    region = [r for r in rows if not r.get("full_search")]
+    return {"sequence": desc, "frames": len(rows), "median_ms": round(med, 2),
+            "p90_ms": round(float(np.percentile(ms, 90)), 2), "min_ms": round(float(ms.min()), 2),
+            "fps_median": round(1000.0 / med, 1), "tracked_share": round(float(np.mean([r["tracking"] for r in rows])), 3),
+            "full_search_share": round(len(full) / len(rows), 3),
+            "stages_median_ms": {"all_frames": stages(rows), "full_search_frames": stages(full),
+                                 "gate_region_frames": stages(region)},
+            "note": "proposals run in a worker thread while the backbone runs: stages overlap"}
+
+
 def _time(fn, seconds: float, min_runs: int = 3) -> dict:
     fn()  # warm-up (allocations, oneDNN primitives)
     ts = []
@@ -110,15 +192,17 @@ def _one(name: str, args) -> dict:
     from companion.perception import build_perception
     from companion.perception.base import DetectorPerception, box_centres, features_at
 
+    from companion.runtime import configure_runtime
+
     prof = load_profile(args.profile)
     p = prof.perception
     threads = args.threads or p.threads  # --threads wins, else the profile's perception.threads
     if threads > 0:
-        torch.set_num_threads(threads)
         prof = prof.with_overrides({"perception.threads": threads})
-    res_threads = torch.get_num_threads()
+    runtime = configure_runtime(threads)  # what the product applies (build_perception does the same)
     img, img_desc, mask_box = _frame_image()
-    res: dict = {"backend": name, "image": img_desc, "frame_wh": [960, 544], "torch_threads": res_threads}
+    res: dict = {"backend": name, "image": img_desc, "frame_wh": [960, 544], "torch_threads": torch.get_num_threads(),
+                 "runtime": runtime}
     t0 = time.perf_counter()
     if name == "embedded":
         perc = build_perception(prof.with_overrides({"perception.backend": "embedded"}))
@@ -167,6 +251,7 @@ def _one(name: str, args) -> dict:
     res["batch2_masked_refeed"] = _time(b2, args.seconds)
     res["batch2_fps"] = round(1000.0 / res["batch2_masked_refeed"]["median_ms"], 1)
     if name == "embedded":
+        res["tracking_loop"] = _tracking_loop(prof, perc, args.seconds)
         # side by side in the same process: the pre-tracking-path re-feed (the whole masked frame
         # stacked with the live one, full-frame proposals on every frame); tools/bench_embedded_tracking.py
         # interleaves the two for steadier ratios
@@ -227,6 +312,11 @@ def run(args: argparse.Namespace) -> int:
         out["results"].append(res)
         print(f"bench: {name}: batch1 {res['batch1_no_mask']['median_ms']} ms, batch2 (masked re-feed) "
               f"{res['batch2_masked_refeed']['median_ms']} ms, peak RSS {res['peak_rss_mb']} MB", file=sys.stderr)
+        if "tracking_loop" in res:
+            tl = res["tracking_loop"]
+            print(f"bench: {name}: tracking path (detector + tracker, {tl['sequence']}): median {tl['median_ms']} ms "
+                  f"= {tl['fps_median']} frames/s; stages {tl['stages_median_ms']['all_frames']}", file=sys.stderr)
+    out["loadavg_end"] = list(os.getloadavg())
     text = json.dumps(out, indent=1)
     if args.out:
         with open(args.out, "w") as f:

@@ -49,12 +49,10 @@ def build_perception(profile):
         from companion.perception.oracle import OraclePerception
 
         return OraclePerception(noise_px=p.oracle_noise_px)
-    import torch
-
     from companion.perception.base import DetectorPerception
+    from companion.runtime import configure_runtime
 
-    if p.threads > 0:
-        torch.set_num_threads(int(p.threads))
+    configure_runtime(int(p.threads))  # allocator, torch / OpenCV threads (companion/runtime.py)
     if p.backend == "embedded":
         from companion.perception.embedded import EmbeddedDetector
 

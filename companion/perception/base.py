@@ -27,7 +27,6 @@ import torch.nn.functional as F
 
 from companion.messages import Detections, Frame
 from companion.perception.errors import PerceptionError
-from companion.perception.errors import PerceptionError
 
 STRIDES = (4, 8, 16, 32)
 
@@ -154,6 +153,9 @@ class DetectorPerception:
         self.name = detector.name
         self.max_detections = int(max_detections)
         self.masked_refeed = bool(masked_refeed)
+        # wall seconds of the last process() call by stage: the detector's own (``last_stages``, e.g.
+        # proposals / backbone passes, which overlap in its threads), then sampling and the total
+        self.last_stages: dict[str, float] = {}
 
     def process(self, frame: Frame, mask_box_xywh_px: np.ndarray | None = None) -> Detections:
         t0 = time.perf_counter()
@@ -189,11 +191,15 @@ class DetectorPerception:
             keep = np.argsort(rank, kind="stable")[: self.max_detections]
             boxes, scores = boxes[keep], scores[keep]
             masks = masks[keep] if masks is not None else None
+        t_sample = time.perf_counter()
         feats = features_at(live.maps, box_centres(boxes))
         target_feature = None
         if mask is not None:
             src = live.target_maps if own else (raws[1].maps if refeed else live.maps)
             target_feature = features_at(src, box_centres(mask[None]))[0]
+        t1 = time.perf_counter()
+        self.last_stages = {**getattr(self.detector, "last_stages", {}), "sampling_s": t1 - t_sample,
+                            "process_s": t1 - t0}
         return Detections(
             t_s=frame.t_s,
             frame_seq=frame.seq,
@@ -204,7 +210,7 @@ class DetectorPerception:
             target_feature=target_feature,
             mask_box_xywh_px=mask,
             masks=masks,
-            latency_s=time.perf_counter() - t0,
+            latency_s=t1 - t0,
         )
 
 

@@ -28,6 +28,7 @@ what the tracker receives:
 from __future__ import annotations
 
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Sequence
 
@@ -75,6 +76,17 @@ class EmbeddedDetector:
         self._since_full = 10 ** 9  # the first frame with a prior is a full search
         self._full_requested = False
         self._full_lock = threading.Lock()
+        # wall seconds of the last detect_masked() by stage (proposals and the two backbone passes
+        # overlap: they run in two threads); read by DetectorPerception / companion bench
+        self.last_stages: dict[str, float] = {}
+
+    @staticmethod
+    def _timed(stages: dict, key: str, fn, *args):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args)
+        finally:
+            stages[key] = time.perf_counter() - t0
 
     def request_full_search(self) -> None:
         """Make the next frame with a prior search the whole frame (re-detection), thread-safe."""
@@ -176,10 +188,13 @@ class EmbeddedDetector:
         """The tracking path: one frame's boxes and maps plus ``target_maps``, the maps of its
         target-masked copy (cropped to the box + margin, see the module docstring), from one call.
         ``mask_box_xywh_px`` must already be clipped to the image."""
+        t0 = time.perf_counter()
+        st: dict[str, float] = {}
         H, W = image.shape[:2]
         w, h = self.feature_input_wh
         full = self._take_full(prior_box_xywh_px is not None)
-        prop = self._pool.submit(self._propose, image, prior_box_xywh_px, full) if self._pool is not None else None
+        prop = (self._pool.submit(self._timed, st, "proposals_s", self._propose, image, prior_box_xywh_px, full)
+                if self._pool is not None else None)
         small = self._small(image)
         crop, (cx0, cy0) = self.masked_crop_of(small, mask_box_xywh_px, (W, H))
         scale = (w / W, h / H)
@@ -187,14 +202,20 @@ class EmbeddedDetector:
         if self.live_region and not full and prior_box_xywh_px is not None:
             live, (lx0, ly0) = self.live_region_of(small, prior_box_xywh_px, (W, H))
         if crop.shape[:2] == small.shape[:2] and live is small:  # the crop is the whole input: one batch
-            maps = self._forward(np.stack([small, crop]))
+            maps = self._timed(st, "backbone_live_s", self._forward, np.stack([small, crop]))
             live_maps, tmaps = [m[0] for m in maps], [m[1] for m in maps]
         else:
             rep = self.crop_replicate_sides(crop, (cx0, cy0))
-            fut = self._pool.submit(self._forward, crop[None], rep) if self._pool is not None else None
-            live_maps = [m[0] for m in self._forward(live[None])]
-            tmaps = [m[0] for m in (fut.result() if fut is not None else self._forward(crop[None], rep))]
-        b, s, p = prop.result() if prop is not None else self._propose(image, prior_box_xywh_px, full)
+            fut = (self._pool.submit(self._timed, st, "backbone_crop_s", self._forward, crop[None], rep)
+                   if self._pool is not None else None)
+            live_maps = [m[0] for m in self._timed(st, "backbone_live_s", self._forward, live[None])]
+            tmaps = [m[0] for m in (fut.result() if fut is not None
+                                    else self._timed(st, "backbone_crop_s", self._forward, crop[None], rep))]
+        b, s, p = (prop.result() if prop is not None
+                   else self._timed(st, "proposals_s", self._propose, image, prior_box_xywh_px, full))
+        st["detect_s"] = time.perf_counter() - t0
+        st["full_search"] = float(full)
+        self.last_stages = st
         return RawDetections(boxes_xywh_px=b, scores=s, priority=p,
                              maps=FeatureMaps(maps=live_maps, scale_xy=scale, offset_xy=(-float(lx0), -float(ly0))),
                              target_maps=FeatureMaps(maps=tmaps, scale_xy=scale, offset_xy=(-float(cx0), -float(cy0))))
@@ -203,6 +224,7 @@ class EmbeddedDetector:
                need_boxes: Sequence[bool] | None = None) -> list[RawDetections]:
         if not images:
             return []
+        t0 = time.perf_counter()
         need = list(need_boxes) if need_boxes is not None else [True] * len(images)
         priors = [prior_box_xywh_px if i == 0 else None for i in range(len(images))]
         fulls = [self._take_full(priors[i] is not None) if need[i] else True for i in range(len(images))]
@@ -220,6 +242,7 @@ class EmbeddedDetector:
             else:
                 b, s, p = self._propose(im, priors[i], fulls[i])
             out.append(RawDetections(boxes_xywh_px=b, scores=s, maps=fms[i], priority=p))
+        self.last_stages = {"detect_s": time.perf_counter() - t0}
         return out
 
     def close(self) -> None:
