@@ -56,9 +56,8 @@ def sim_profile(profile, *, perception: str, width: int | None, height: int | No
         cc = profile.controller
         for name in ("kp_phi", "kd_phi", "kp_tau", "kd_tau", "kp_psi", "kd_psi"):
             ov[f"controller.{name}"] = getattr(cc, name) * k
-            if getattr(cc.standoff, name, None) is not None:
-                ov[f"controller.standoff.{name}"] = getattr(cc.standoff, name) * k
-        ov["controller.standoff.size_noise_px"] = cc.standoff.size_noise_px * sx
+        if cc.mode == "standoff":  # (the paper mode reads no stand-off field)
+            ov["controller.standoff.size_noise_px"] = cc.standoff.size_noise_px * sx
     if perception == "oracle":
         # oracle = the true box (+ the profile's noise) as the tracker's input, to test control alone:
         # the pixel template layer would re-estimate that box from the image, so it is switched off.
@@ -121,11 +120,13 @@ class Prompter:
     the app waits for a target, before the first engagement only (after a loss the app must cope
     by itself); again every 2 s while nothing got selected."""
 
-    def __init__(self, inbox, obs: Observer, rec: FlightRecord, echo):
-        self.inbox, self.obs, self.rec, self.echo = inbox, obs, rec, echo
+    def __init__(self, inbox, obs: Observer, rec: FlightRecord, echo, box: bool = False):
+        # box: the flight renders no pixels (oracle, no video): a blank frame has nothing to click
+        # on (the click search would find no object under the click), so the operator draws the true box
+        self.inbox, self.obs, self.rec, self.echo, self.box = inbox, obs, rec, echo, box
 
     def poll(self, now: float, app) -> None:
-        from companion.io.prompt import PointPrompt
+        from companion.io.prompt import BoxPrompt, PointPrompt
 
         rec, obs = self.rec, self.obs
         if obs.first_truth is None or obs.state != "WAITING_FOR_TARGET" or rec.engaged_t_s is not None:
@@ -135,9 +136,13 @@ class Prompter:
             return
         _seq, (x, y, w, h), _wh = obs.first_truth
         try:
-            self.inbox.put(PointPrompt(x + w / 2, y + h / 2))
+            if self.box:
+                self.inbox.put(BoxPrompt((float(x), float(y), float(w), float(h))))
+                self.echo(f"  prompt: the true box ({x:.0f}, {y:.0f}, {w:.0f}, {h:.0f}) (no pixels to click on)")
+            else:
+                self.inbox.put(PointPrompt(x + w / 2, y + h / 2))
+                self.echo(f"  prompt: click at the true box centre ({x + w / 2:.0f}, {y + h / 2:.0f})")
             rec.prompt_t_s = now
-            self.echo(f"  prompt: click at the true box centre ({x + w / 2:.0f}, {y + h / 2:.0f})")
         except ValueError as e:
             self.echo(f"  prompt rejected: {e}")
 

@@ -122,7 +122,7 @@ class LockstepFlight:
             op = attach_operator(self.app, prof.with_overrides({"prompt.liveview_enabled": False}),
                                  record_dir=record_dir, argv=sys.argv)
             self.recorder = op.recorder
-        self.prompter = Prompter(self.inbox, self.obs, self.rec, echo)
+        self.prompter = Prompter(self.inbox, self.obs, self.rec, echo, box=not self.camera.pixels)
         # rates on the nanosecond grid
         self.dt_ns = round(s.physics_dt_s * NS)
         self.ctrl_ns = round(NS / prof.controller.rate_hz)
