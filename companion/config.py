@@ -165,17 +165,10 @@ class StandoffConfig(_Section):
     min_time_to_contact_s: Pos = 2.0  # brake when h / (dh/dt) falls below this
     speed_max_mps: Pos = 2.0  # bound on the estimated closing speed
     gain_rate_mps: NonNeg = 4.0  # damping: forward accel per unit of (growth rate / size ratio), 1/s -> m/s^2
-    accel_max_mps2: Pos = 2.0  # bound on the stand-off forward / backward acceleration
     range_error_max: Pos = 4.0  # clip of the normalised range error d/d* - 1 (far away = no bigger push)
     size_noise_px: Pos = 2.0  # std of the measured box height, for the ln-size Kalman filter
     rate_process_noise: Pos = 1.0  # process noise of that filter's growth rate (1/s^3)
     assumed_target_height_m: NonNeg = 0.0  # prior target height for a metric speed bound; 0 = unknown
-    # Stand-off mode's own lateral / vertical PD gains (px -> m/s^2, px/s -> m/s^2): the paper's
-    # are nearly undamped on a PX4 vehicle (kd/kp = 3 ms on e_h), which limit-cycles near a target.
-    kp_phi: NonNeg = 0.01
-    kd_phi: NonNeg = 0.008
-    kp_tau: NonNeg = 0.012
-    kd_tau: NonNeg = 0.01
     accel_filter_s: NonNeg = 0.3  # low-pass on the stand-off push (pitch jitter from a noisy growth rate)
     view_margin_deg: NonNeg = 3.0  # forward push bounded so the pitch keeps the whole box this far inside the view
     # Robustness to a loose / jumpy detector (defaults = off, the behaviour before they existed)
@@ -188,8 +181,9 @@ class StandoffConfig(_Section):
                               # not fed to the size filter, and the push may only brake (0 = off)
     aspect_ref_s: Pos = 3.0  # time constant of that reference (viewpoint changes are slow)
     speed_model_leak_per_s: NonNeg = 0.0  # model-free speed bound: v' = a_cmd - leak v, push <= leak v_max + (v_max - v)/1 s; 0 = off
-    kp_psi: NonNeg | None = None  # stand-off mode's yaw gains; None = the controller's (the paper's)
-    kd_psi: NonNeg | None = None
+
+
+STANDOFF_FIELDS_PAPER_READS = ("target_height_frac",)
 
 
 class ControllerConfig(_Section):
@@ -197,8 +191,11 @@ class ControllerConfig(_Section):
 
     mode: Literal["paper", "standoff"] = "standoff"
     mass_kg: Pos = 1.3
-    pitch_accel_mps2: NonNeg = 0.5  # a-bar_theta: 0.5 indoor, 5 outdoor
+    # a-bar_theta (0.5 indoor, 5 outdoor): the paper mode's constant forward push, and in stand-off
+    # mode the bound on the regulated push (forward and backward): one field for one quantity
+    pitch_accel_mps2: NonNeg = 0.5
     beta: Unit = 0.15  # complementary filter on the forward acceleration
+    # The image PD gains of whichever mode flies (defaults: the paper's, method.md section 3)
     kp_phi: NonNeg = 0.05  # lateral, on e_w (px) -> m/s^2
     kd_phi: NonNeg = 0.001
     kp_tau: NonNeg = 0.08  # vertical, on e_h
@@ -229,6 +226,18 @@ class ControllerConfig(_Section):
     def _thrust_range(self) -> "ControllerConfig":
         if not self.thrust_min_01 < self.hover_thrust_01 < self.thrust_max_01:
             raise ValueError("need thrust_min_01 < hover_thrust_01 < thrust_max_01")
+        return self
+
+    @model_validator(mode="after")
+    def _every_field_acts(self) -> "ControllerConfig":
+        """The paper mode reads nothing of [controller.standoff] but the stand-off box height (the
+        flying-height setpoint scales with it): another value there would be silently ignored."""
+        if self.mode == "paper":
+            ignored = [k for k in StandoffConfig.model_fields if k not in STANDOFF_FIELDS_PAPER_READS
+                       and getattr(self.standoff, k) != StandoffConfig.model_fields[k].default]
+            if ignored:
+                raise ValueError(f'controller.mode = "paper" ignores controller.standoff.{", controller.standoff.".join(ignored)}'
+                                 ' (remove them, or fly mode = "standoff")')
         return self
 
 

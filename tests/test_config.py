@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from companion.cli import main
-from companion.config import ProfileError, load_profile, profile_to_toml
+from companion.config import ControllerConfig, ProfileError, load_profile, profile_to_toml
 from px4mock import REPO
 
 
@@ -20,7 +20,11 @@ def test_shipped_profiles_validate_and_hold_the_papers_values(capsys):
     assert t.ekf.q_diag == [0.01, 0.01, 0.01, 0.01, 0.1, 0.1] and t.ekf.r_diag == [0.5] * 4
     c = ind.controller
     assert (c.beta, c.mass_kg, c.pitch_accel_mps2, out.controller.pitch_accel_mps2) == (0.15, 1.3, 0.5, 5.0)
-    assert (c.kp_phi, c.kd_phi, c.kp_tau, c.kd_tau, c.kp_psi, c.kd_psi) == (0.05, 0.001, 0.08, 0.00025, 0.095, 0.0004)
+    paper = ControllerConfig()  # the schema's defaults are the paper's gains; the profiles fly stand-off's
+    assert (paper.kp_phi, paper.kd_phi, paper.kp_tau, paper.kd_tau, paper.kp_psi, paper.kd_psi) == (
+        0.05, 0.001, 0.08, 0.00025, 0.095, 0.0004)
+    assert c.mode == out.controller.mode == "standoff"
+    assert (c.kp_phi, c.kd_phi, c.kp_tau, c.kd_tau, c.kp_psi, c.kd_psi) == (0.006, 0.006, 0.006, 0.006, 0.05, 0.0004)
     assert (ind.camera.width_px, ind.camera.height_px, ind.camera.rate_hz, c.rate_hz) == (960, 544, 60.0, 100.0)
     assert out.tracker == ind.tracker  # outdoor extends indoor
     assert out.name == "outdoor" and out.controller.tilt_max_deg > c.tilt_max_deg
@@ -54,6 +58,13 @@ BAD = {
     "negative_rate": ("[camera]\nrate_hz = 0\n", "camera.rate_hz"),
     "principal_point": ("[camera]\ncx_px = 5000\n", "camera"),
     "token_off_loopback": ('[prompt]\nhost = "0.0.0.0"\n', "prompt"),
+    # one forward push: the stand-off bound is controller.pitch_accel_mps2, no second field
+    "standoff_accel_field_gone": ("[controller.standoff]\naccel_max_mps2 = 2.0\n",
+                                  "controller.standoff.accel_max_mps2: unknown key"),
+    "standoff_gains_gone": ("[controller.standoff]\nkp_phi = 0.01\n", "controller.standoff.kp_phi: unknown key"),
+    # every field of the selected mode acts: the paper mode would ignore indoor's stand-off tuning
+    "paper_mode_ignores_standoff": ('[controller]\nmode = "paper"\n',
+                                    'controller: Value error, controller.mode = "paper" ignores controller.standoff.'),
 }
 
 
@@ -160,3 +171,16 @@ def test_run_refuses_an_empty_profile_at_start_up(tmp_path):
     r = subprocess.run([sys.executable, "-m", "companion", "run", "--profile", str(f), "--camera", "none"], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.strip() == f"{f}: empty profile: it must set name or extends (a failed write leaves such a file)", r.stderr
+
+
+def test_paper_mode_profile_without_standoff_fields_validates_and_round_trips(tmp_path, capsys):
+    f = tmp_path / "paper.toml"
+    f.write_text('name = "paper"\n[controller]\nmode = "paper"\npitch_accel_mps2 = 0.5\n'
+                 '[controller.standoff]\ntarget_height_frac = 0.3\n')  # the flying-height setpoint reads it
+    assert main(["profile", "validate", str(f)]) == 0
+    p = load_profile(f)
+    g = tmp_path / "resolved.toml"
+    g.write_text(profile_to_toml(p))
+    assert load_profile(g).model_dump() == p.model_dump()
+    with pytest.raises(ProfileError, match="ignores controller.standoff.gain_size_mps2"):
+        p.with_overrides({"controller.standoff.gain_size_mps2": 3.0})

@@ -37,7 +37,7 @@ def test_corridor_standoff_reaches_and_holds(tmp_path):
 
 def test_paper_mode_never_stops_approaching(tmp_path):
     """The motivation for the stand-off: the paper's constant push flies into the object."""
-    rep = fly(None, "corridor", 1, duration_s=14.0, out_dir=tmp_path, overrides={"controller.mode": "paper"}, **SMALL)
+    rep = fly(None, "corridor", 1, duration_s=14.0, out_dir=tmp_path, overrides={"controller.mode": "paper", "controller.standoff": {}}, **SMALL)
     assert rep["collided"] or min(_standoff_distances(tmp_path)) < 0.8
 
 

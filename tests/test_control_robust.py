@@ -97,7 +97,7 @@ def test_speed_bound_does_not_trust_the_box():
     """A box that never grows (a too-small, jumpy detection reads as 'far, not closing') would ask
     for full push forever; the integral of the commanded acceleration caps the speed at v_max."""
     so = IND.controller.standoff.model_copy(update={"accel_filter_s": 0.0, "speed_model_leak_per_s": 0.2})
-    r = StandoffRegulator(so, 544, 520.0)
+    r = StandoffRegulator(so, 544, 520.0, IND.controller.pitch_accel_mps2)
     v_true, a = 0.0, 0.0
     for i in range(3000):  # 30 s at 100 Hz; true drag 0.35/s, faster than the model's leak
         t = i * 0.01
@@ -111,7 +111,7 @@ def test_speed_bound_does_not_trust_the_box():
 
 def test_size_gate_ignores_a_box_jump_and_accepts_a_real_change():
     so = IND.controller.standoff.model_copy(update={"accel_filter_s": 0.0})
-    r = StandoffRegulator(so, 544, 520.0)
+    r = StandoffRegulator(so, 544, 520.0, IND.controller.pitch_accel_mps2)
     seq = 0
     for i in range(200):  # steady 100 px box at 10 Hz
         if i % 10 == 0:
@@ -167,7 +167,7 @@ def test_a_shrunk_box_is_believed_later_than_a_grown_one():
     so = IND.controller.standoff.model_copy(update={"accel_filter_s": 0.0, "size_gate_max_rejects": 2,
                                                     "size_gate_max_rejects_shrink": 6})
     for h_new, n_expected in ((50.0, 6), (200.0, 2)):
-        r = StandoffRegulator(so, 544, 520.0)
+        r = StandoffRegulator(so, 544, 520.0, IND.controller.pitch_accel_mps2)
         seq = 0
         for i in range(200):
             if i % 10 == 0:
@@ -187,7 +187,7 @@ def test_a_box_of_implausible_aspect_only_brakes():
     bin was 98 x 189): not fed to the size filter, and the push may not be positive."""
     so = IND.controller.standoff.model_copy(update={"accel_filter_s": 0.0, "aspect_tol": 1.3,
                                                     "speed_model_leak_per_s": 0.0})
-    r = StandoffRegulator(so, 544, 520.0)
+    r = StandoffRegulator(so, 544, 520.0, IND.controller.pitch_accel_mps2)
     seq = 0
     for i in range(200):  # a far, plausible box: the regulator pushes
         if i % 10 == 0:

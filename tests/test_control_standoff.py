@@ -11,6 +11,13 @@ from companion.control.standoff import LogSizeFilter, StandoffRegulator
 
 IND = load_profile("indoor").controller.standoff
 OUT = load_profile("outdoor").controller.standoff
+# the stand-off push's bound is the mission's forward push, controller.pitch_accel_mps2
+A_MAX = {id(IND): load_profile("indoor").controller.pitch_accel_mps2,
+         id(OUT): load_profile("outdoor").controller.pitch_accel_mps2}
+
+
+def _reg(cfg, a_max=None):
+    return StandoffRegulator(cfg, 544, 520.0, a_max if a_max is not None else A_MAX.get(id(cfg), 5.0))
 
 
 def test_log_size_filter_finds_the_growth_rate():
@@ -28,7 +35,7 @@ def test_log_size_filter_finds_the_growth_rate():
 
 
 def test_at_the_standoff_and_still_no_push():
-    r = StandoffRegulator(IND.model_copy(update={"accel_filter_s": 0.0}), 544, 520.0)
+    r = _reg(IND.model_copy(update={"accel_filter_s": 0.0}), A_MAX[id(IND)])
     a = 1.0
     for i in range(60):
         a, info = r.step(i / 100, IND.target_height_frac * 544, i // 3)
@@ -37,7 +44,7 @@ def test_at_the_standoff_and_still_no_push():
 
 def test_reference_respects_time_to_contact_and_speed_bounds():
     for cfg in (IND, OUT):
-        r = StandoffRegulator(cfg, 544, 520.0)
+        r = _reg(cfg)
         for h in (5.0, 20.0, 60.0, 150.0):
             r.reset()
             _, info = r.step(0.0, h, 0)
@@ -47,7 +54,7 @@ def test_reference_respects_time_to_contact_and_speed_bounds():
 
 
 def test_approaching_too_fast_brakes():
-    r = StandoffRegulator(IND.model_copy(update={"accel_filter_s": 0.0}), 544, 520.0)
+    r = _reg(IND.model_copy(update={"accel_filter_s": 0.0}), A_MAX[id(IND)])
     a = None
     for i in range(90):  # 60 px growing 50 %/s: time to contact 2 s < 2.5 s
         t = i / 30
@@ -59,7 +66,7 @@ def test_approaching_too_fast_brakes():
 @given(st.lists(st.floats(0.5, 5000.0), min_size=1, max_size=20), st.sampled_from(["indoor", "outdoor"]))
 def test_push_is_always_bounded_and_finite(heights, prof):
     cfg = IND if prof == "indoor" else OUT
-    r = StandoffRegulator(cfg, 544, 520.0)
+    r = _reg(cfg)
     for i, h in enumerate(heights):
         a, info = r.step(i * 0.01, h, i // 2)
-        assert math.isfinite(a) and abs(a) <= cfg.accel_max_mps2 + 1e-12
+        assert math.isfinite(a) and abs(a) <= A_MAX[id(cfg)] + 1e-12

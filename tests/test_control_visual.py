@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.config import load_profile
+from companion.config import ControllerConfig, load_profile
 from companion.control import VisualController
 from companion.control.limits import sanitize
 from companion.frames import PinholeCamera, euler_zyx_from_quat, quat_from_euler_zyx, quat_to_rot, tilt_rad, wrap_pi
@@ -20,8 +20,12 @@ CAM = PinholeCamera.from_config(PROFILE.camera)
 CX, CY = CAM.cx_px, CAM.cy_px
 
 
+PAPER_GAINS = {k: getattr(ControllerConfig(), k) for k in ("kp_phi", "kd_phi", "kp_tau", "kd_tau", "kp_psi", "kd_psi")}
+
+
 def make(mode="paper", **over):
-    cfg = PROFILE.controller.model_copy(update={"mode": mode, **over})
+    """The profile's controller; in paper mode with the paper's gains (the schema's defaults)."""
+    cfg = PROFILE.controller.model_copy(update={"mode": mode, **(PAPER_GAINS if mode == "paper" else {}), **over})
     return VisualController(cfg, CAM)
 
 
@@ -181,16 +185,17 @@ def test_coasting_decays_push_and_bounds_lateral():
 
 
 def test_standoff_pushes_when_small_and_backs_off_when_large():
+    # (a push bound of 2 m/s^2: room to see the regulator work; indoor flies 0.5)
     # 1 s: past the push's ramp-in (accel_filter_s)
-    far = run(make("standoff"), lambda t: est(CX, CY, t, h=40, seq=int(t * 100)), n=100)
-    near = run(make("standoff"), lambda t: est(CX, CY, t, h=400, seq=int(t * 100)), n=100)
-    at = run(make("standoff"), lambda t: est(CX, CY, t, h=0.35 * 544, seq=int(t * 100)), n=100)
+    far = run(make("standoff", pitch_accel_mps2=2.0), lambda t: est(CX, CY, t, h=40, seq=int(t * 100)), n=100)
+    near = run(make("standoff", pitch_accel_mps2=2.0), lambda t: est(CX, CY, t, h=400, seq=int(t * 100)), n=100)
+    at = run(make("standoff", pitch_accel_mps2=2.0), lambda t: est(CX, CY, t, h=0.35 * 544, seq=int(t * 100)), n=100)
     assert far.info["a_bar_mps2"] > 0.5 and near.info["a_bar_mps2"] < -0.1 and abs(at.info["a_bar_mps2"]) < 1e-6
 
 
 def test_standoff_push_ramps_in_from_zero():
     """No pitch jolt when OFFBOARD engages: the first command has no forward push, then it ramps."""
-    c = make("standoff")
+    c = make("standoff", pitch_accel_mps2=2.0)
     first = c.step(est(CX, CY, 0.0, h=40, seq=0), imu(0.0), 0.0)
     assert abs(first.info["a_bar_mps2"]) < 1e-9
     pushes = [c.step(est(CX, CY, 0.01 * i, h=40, seq=i), imu(0.01 * i), 0.01 * i).info["a_bar_mps2"] for i in range(1, 100)]
@@ -199,13 +204,13 @@ def test_standoff_push_ramps_in_from_zero():
 
 def test_standoff_brakes_on_fast_growth():
     """Same size, but growing fast (short time to contact) -> braking."""
-    c = make("standoff")
+    c = make("standoff", pitch_accel_mps2=2.0)
     h0 = 0.2 * 544
     cmd = None
     for i in range(60):  # h grows 60 %/s: time to contact ~1.7 s < 2.5 s
         t = i * 0.01
         cmd = c.step(est(CX, CY, t, h=h0 * math.exp(0.6 * t), seq=i // 3), imu(t), t)
-    steady = run(make("standoff"), lambda t: est(CX, CY, t, h=h0 * math.exp(0.6 * 0.59), seq=0), n=3)
+    steady = run(make("standoff", pitch_accel_mps2=2.0), lambda t: est(CX, CY, t, h=h0 * math.exp(0.6 * 0.59), seq=0), n=3)
     assert cmd.info["eta_1ps"] > 0.4
     assert cmd.info["a_bar_mps2"] < steady.info["a_bar_mps2"] - 1.0
 
@@ -218,16 +223,25 @@ def test_standoff_push_is_bounded_by_the_view():
     half_fov = 0.5 * CAM.vertical_fov_rad()
     assert cmd.info["a_bar_mps2"] <= cmd.info["a_view_max_mps2"] + 1e-12
     assert math.atan2(cmd.info["a_view_max_mps2"], 9.80665) < half_fov
-    assert cmd.info["a_view_max_mps2"] < p.controller.standoff.accel_max_mps2
+    assert cmd.info["a_view_max_mps2"] < p.controller.pitch_accel_mps2
 
 
 def test_paper_and_standoff_modes_switch_at_run_time():
     c = make("standoff")
-    assert c.gains.kp_tau == PROFILE.controller.standoff.kp_tau
+    assert c.gains.kp_tau == PROFILE.controller.kp_tau  # one set of gains, whichever mode flies
     c.mode = "paper"
-    assert c.gains.kp_tau == PROFILE.controller.kp_tau == 0.08
+    assert c.gains.kp_tau == PROFILE.controller.kp_tau
     cmd = run(c, lambda t: est(CX, CY, t))
     assert cmd.info["mode"] == "paper" and math.isclose(cmd.info["a_bar_mps2"], PROFILE.controller.pitch_accel_mps2)
+
+
+def test_the_forward_push_field_bounds_the_standoff_push():
+    """controller.pitch_accel_mps2 is the paper mode's push and the stand-off push's bound: a tiny
+    far box asks for the full push, which is exactly that field (below the view bound)."""
+    for a_max in (0.3, 0.5):  # (below the box-free speed bound over these 2 s)
+        c = make("standoff", pitch_accel_mps2=a_max)
+        cmd = run(c, lambda t: est(CX, CY, t, h=40, seq=int(t * 100)), n=200)
+        assert math.isclose(cmd.info["a_bar_mps2"], a_max, rel_tol=0.01)  # (its low-pass has converged)
 
 
 def test_pitching_at_a_far_target_gives_no_vertical_error_rate():

@@ -14,7 +14,8 @@ eta* = (k_s / k_r)(1 - rho) (i.e. dd/dt = -(k_s/k_r)(d - d*)), so the bounds go 
     eta* = clip((k_s / k_r)(1 - rho), -1/TTC_min, min(1/TTC_min, v_max / d_hat))
     a_bar = k_r (eta* - eta) / max(rho, 0.5)           (k_s: gain_size_mps2, k_r: gain_rate_mps)
 
-clipped to +-accel_max_mps2 and low-passed (accel_filter_s): the time to contact never drops below TTC_min in steady approach,
+clipped to +-accel_max_mps2 (the controller's pitch_accel_mps2: the mission's forward push is
+the stand-off push's bound) and low-passed (accel_filter_s): the time to contact never drops below TTC_min in steady approach,
 and with a prior target height the closing speed stays below v_max.  d_hat = f_y H_assumed / h is
 used only when ``assumed_target_height_m`` > 0 (e.g. 1.7 m for a person); without it the speed is
 bounded in relative terms by the time-to-contact limit alone.  rho is floored at
@@ -109,8 +110,9 @@ class LogSizeFilter:
 class StandoffRegulator:
     """a_bar (m/s^2, forward) from the target's apparent height; see the module doc."""
 
-    def __init__(self, cfg, image_height_px: int, fy_px: float):
+    def __init__(self, cfg, image_height_px: int, fy_px: float, accel_max_mps2: float):
         self.cfg = cfg
+        self.accel_max_mps2 = float(accel_max_mps2)  # controller.pitch_accel_mps2
         self.h_star_px = cfg.target_height_frac * float(image_height_px)
         self.fy_px = float(fy_px)
         self.filter = LogSizeFilter(cfg.rate_process_noise)
@@ -202,7 +204,7 @@ class StandoffRegulator:
         # 1/rho turns the 1/TTC error into a speed error (d = d*/rho); floored at rho = 0.5, or far
         # away a small box's noisy growth rate would be amplified into pitch jitter
         a = c.gain_rate_mps * (eta_ref - eta) / max(rho, RHO_GAIN_MIN)
-        a = min(max(a, -c.accel_max_mps2), c.accel_max_mps2)
+        a = min(max(a, -self.accel_max_mps2), self.accel_max_mps2)
         if self._implausible:
             # not the whole target: never push on it, and brake the speed we commanded ourselves
             # (v_model, box-free) to zero in ~1 s — a zero push alone coasts on (little drag)

@@ -5,9 +5,9 @@ an :class:`AttitudeThrust` for PX4 (q FRD->NED, thrust 0..1).  What it promises:
 
 * TRACKING: the law, with tilt (on f_d), thrust range, lateral/vertical correction and yaw-rate
   limits (the yaw offset psi_d - psi is bounded by yaw_rate_max / MC_YAW_P).  ``mode`` "paper":
-  a_bar = pitch_accel_mps2 (constant push), the paper's gains; "standoff": a_bar from
-  :mod:`standoff`, the stand-off section's better-damped lateral / vertical gains, and the force
-  built in the level heading frame (``law.desired_force_level``).
+  a_bar = pitch_accel_mps2 (constant push); "standoff": a_bar from :mod:`standoff`, bounded by
+  +-pitch_accel_mps2, and the force built in the level heading frame (``law.desired_force_level``).
+  Both fly the controller's one set of image PD gains (kp_phi ... kd_psi).
 * COASTING: the forward push decays as exp(-t_coast / coast_decay_s); lateral, vertical and yaw
   corrections keep running on the EKF prediction, never exceed, per axis, the magnitude they had
   at the last TRACKING step, and fade with the same factor (so the vehicle levels out smoothly).
@@ -67,19 +67,10 @@ class VisualController:
         self.cfg = cfg
         self.camera = camera
         self.mode: str = cfg.mode
-        self.paper_gains = law.Gains(cfg.kp_phi, cfg.kd_phi, cfg.kp_tau, cfg.kd_tau, cfg.kp_psi, cfg.kd_psi)
-        so = cfg.standoff
-        self.standoff_gains = law.Gains(so.kp_phi, so.kd_phi, so.kp_tau, so.kd_tau,
-                                        cfg.kp_psi if so.kp_psi is None else so.kp_psi,
-                                        cfg.kd_psi if so.kd_psi is None else so.kd_psi)
-        self.standoff = StandoffRegulator(cfg.standoff, camera.height_px, camera.fy_px)
+        self.gains = law.Gains(cfg.kp_phi, cfg.kd_phi, cfg.kp_tau, cfg.kd_tau, cfg.kp_psi, cfg.kd_psi)
+        self.standoff = StandoffRegulator(cfg.standoff, camera.height_px, camera.fy_px, cfg.pitch_accel_mps2)
         self._yaw_ned_last = 0.0
         self.reset()
-
-    @property
-    def gains(self) -> law.Gains:
-        """The paper's gains in "paper" mode; stand-off mode's own lateral/vertical PD otherwise."""
-        return self.standoff_gains if self.mode == "standoff" else self.paper_gains
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
