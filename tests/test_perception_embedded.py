@@ -281,3 +281,44 @@ def test_live_region_keeps_boxes_and_close_features():
         assert float(da.target_feature @ db.target_feature) > 0.9999
     a.detector.close()
     b.detector.close()
+
+
+def test_onnxruntime_backbone_matches_torch():
+    """The ONNX Runtime graph (the default on the CPU) computes the torch reference's maps: plain
+    (odd sizes: TF "same" padding) and with every replicate pattern of the masked crop."""
+    from companion.perception.effnet_ort import OrtBackbone
+    from companion.perception.embedded import EmbeddedDetector
+
+    ref = EmbeddedDetector((320, 192), parallel=False, backbone_runtime="torch")
+    ort = OrtBackbone(ref.net, threads=1)
+    rng = np.random.default_rng(0)
+    cases = [((2, 192, 320), None), ((1, 272, 480), None), ((1, 33, 47), None)]
+    cases += [((1, 128, 96), tuple(bool(m >> i & 1) for i in range(4))) for m in range(16)]
+    cases += [((1, 75, 133), (True, False, True, False))]
+    for shape, rep in cases:
+        batch = rng.integers(0, 256, (*shape, 3), dtype=np.uint8)
+        for a, b in zip(ref._forward(batch, rep), ort.feature_maps(batch, rep)):
+            assert tuple(a.shape) == b.shape
+            assert float(np.abs(a.numpy() - b).max()) <= 1e-5 * float(np.abs(a.numpy()).max()) + 1e-5, (shape, rep)
+    ref.close()
+
+
+def test_onnxruntime_detector_matches_torch_detector():
+    """End to end on the tracking path: same boxes, features within float tolerance."""
+    from companion.perception.base import DetectorPerception
+    from companion.perception.embedded import EmbeddedDetector
+
+    img, box = big_scene(), np.array([450, 250, 40, 60], np.float32)
+    frame = Frame(t_s=0.0, seq=0, image_bgr=img)
+    kw = dict(full_search_every=2, live_region=True)
+    a = DetectorPerception(EmbeddedDetector((320, 192), backbone_runtime="torch", **kw))
+    b = DetectorPerception(EmbeddedDetector((320, 192), backbone_runtime="onnxruntime", **kw))
+    assert a.detector.backbone_runtime == "torch" and b.detector.backbone_runtime == "onnxruntime"
+    for mask in (None, box, box):  # no mask; a full-search frame; a gate-region frame (live region pass)
+        da, db = a.process(frame, mask), b.process(frame, mask)
+        assert np.array_equal(da.boxes_xywh_px, db.boxes_xywh_px) and np.array_equal(da.scores, db.scores)
+        assert np.abs(da.features - db.features).max() < 1e-5
+        if mask is not None:
+            assert np.abs(da.target_feature - db.target_feature).max() < 1e-5
+    a.detector.close()
+    b.detector.close()

@@ -208,6 +208,7 @@ def _one(name: str, args) -> dict:
         perc = build_perception(prof.with_overrides({"perception.backend": "embedded"}))
         res["feature_input_wh"] = list(perc.detector.feature_input_wh)
         res["proposal_long_side_px"] = perc.detector.proposal_long_side_px
+        res["backbone_runtime"] = perc.detector.backbone_runtime
     elif name.startswith("fastsam-"):
         from companion.perception.fastsam import FastSamDetector
 

@@ -61,7 +61,8 @@ def build_perception(profile):
                                proposal_long_side_px=p.proposal_long_side_px,
                                device=p.device, weights_path=weights, masked_crop=p.masked_crop,
                                masked_crop_margin_px=p.masked_crop_margin_px,
-                               full_search_every=p.full_search_every, live_region=p.live_region)
+                               full_search_every=p.full_search_every, live_region=p.live_region,
+                               threads=p.threads)
     elif p.backend == "fastsam":
         path = resolve_weights_path(profile)
         from companion.perception.fastsam import FastSamDetector

@@ -50,7 +50,10 @@ class EmbeddedDetector:
                  device: str = "cpu", weights_path: str | None = None, parallel: bool = True,
                  window_factor: float = 4.0, masked_crop: bool = True, masked_crop_margin_px: int = 64,
                  full_search_every: int = 1, masked_crop_replicate: bool = True, live_region: bool = False,
-                 live_region_margin_px: int = 32):
+                 live_region_margin_px: int = 32, backbone_runtime: str = "auto", threads: int = 1):
+        """``backbone_runtime``: "onnxruntime" (the same network as an ONNX graph, see
+        :mod:`.effnet_ort`; CPU only), "torch" (the reference), "auto" (onnxruntime on the CPU when
+        the ``[onnx]`` extra is installed, else torch).  ``threads``: ONNX Runtime's intra-op threads."""
         self.feature_input_wh = (int(feature_input_wh[0]), int(feature_input_wh[1]))
         if min(self.feature_input_wh) < 32:
             raise PerceptionError(f"feature input {self.feature_input_wh} too small (>= 32 px per side)")
@@ -62,6 +65,20 @@ class EmbeddedDetector:
         if self.channels_last:
             net = net.to(memory_format=torch.channels_last)
         self.net = net.to(self.device)
+        self._ort = None
+        if backbone_runtime not in ("auto", "onnxruntime", "torch"):
+            raise PerceptionError(f"backbone runtime {backbone_runtime!r}: expected auto, onnxruntime or torch")
+        if backbone_runtime != "torch" and self.device.type == "cpu":
+            try:
+                from companion.perception.effnet_ort import shared_backbone
+
+                self._ort = shared_backbone(net, (weights_path, threads))
+            except ImportError as e:
+                if backbone_runtime == "onnxruntime":
+                    raise PerceptionError(f"backbone runtime onnxruntime needs the [onnx] extra: {e}") from e
+        elif backbone_runtime == "onnxruntime":
+            raise PerceptionError(f"backbone runtime onnxruntime runs on the CPU only (device {device!r})")
+        self.backbone_runtime = "onnxruntime" if self._ort is not None else "torch"
         self.proposal_long_side_px = int(proposal_long_side_px)
         self.window_factor = float(window_factor)
         self._local = threading.local()  # one ProposalGenerator per thread
@@ -120,6 +137,8 @@ class EmbeddedDetector:
     def _forward(self, batch: np.ndarray, replicate: tuple[bool, bool, bool, bool] | None = None) -> list[torch.Tensor]:
         """(B, h, w, 3) uint8 BGR -> the four maps (B, C, h_s, w_s).  The NHWC array viewed as NCHW is
         already channels_last; the stem takes BGR, so no flip or layout copy is made."""
+        if self._ort is not None:
+            return [torch.from_numpy(m) for m in self._ort.feature_maps(batch, replicate)]
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(batch)).to(self.device).permute(0, 3, 1, 2)
             x = x.float().mul_(1.0 / 127.5).sub_(1.0)  # (x/255 - 0.5)/0.5
