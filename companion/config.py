@@ -183,6 +183,22 @@ class StandoffConfig(_Section):
     speed_model_leak_per_s: NonNeg = 0.0  # model-free speed bound: v' = a_cmd - leak v, push <= leak v_max + (v_max - v)/1 s; 0 = off
 
 
+class AltitudeGuardConfig(_Section):
+    """A floor and a ceiling above the ground (companion/control/altitude.py): the vertical
+    acceleration is bounded so that braking at brake_accel_mps2 stops the vehicle between them."""
+
+    floor_m: NonNeg = 0.5
+    ceiling_m: Pos = 2.3
+    brake_accel_mps2: Pos = 1.0  # the deceleration the approach to a limit is planned with
+    velocity_gain_per_s: Pos = 2.0  # vertical speed error -> acceleration bound
+
+    @model_validator(mode="after")
+    def _band(self) -> "AltitudeGuardConfig":
+        if not self.floor_m < self.ceiling_m:
+            raise ValueError("need floor_m < ceiling_m")
+        return self
+
+
 STANDOFF_FIELDS_PAPER_READS = ("target_height_frac",)
 
 
@@ -221,6 +237,7 @@ class ControllerConfig(_Section):
     correction_jerk_max_mps3: Pos = 1.0e9  # slew limit on the lateral / vertical corrections (thrust slew)
     vertical_accel_max_mps2: Pos | None = None  # bound on the vertical correction alone; None = lateral_accel_max_mps2
     standoff: StandoffConfig = StandoffConfig()
+    altitude: AltitudeGuardConfig = AltitudeGuardConfig()
 
     @model_validator(mode="after")
     def _thrust_range(self) -> "ControllerConfig":

@@ -53,6 +53,11 @@ class ImuSample:
     gyro_frd_radps: np.ndarray  # (3,) body rates p, q, r
     q_frd_to_ned: np.ndarray  # (4,) w, x, y, z
     accel_frd_mps2: np.ndarray | None = None  # (3,) specific force, about (0, 0, -9.81) at rest
+    # PX4's local position (origin: where its estimator started) and a downward distance sensor
+    # (None: not reported, stale, or out of its valid range): the altitude guard's inputs
+    z_ned_m: float | None = None
+    vz_ned_mps: float | None = None
+    distance_bottom_m: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gyro_frd_radps", _readonly(np.asarray(self.gyro_frd_radps, dtype=float)))

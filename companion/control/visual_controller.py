@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-from companion.control import law
+from companion.control import altitude, law
 from companion.control.law import _clip
 from companion.control.standoff import StandoffRegulator
 from companion.frames import (
@@ -119,6 +119,24 @@ class VisualController:
         # grow the box and climb again (measured: 3.2-3.9 m under a 2.8 m ceiling with a 1.5 cap)
         ratio = min(max(h / self.standoff.h_star_px, 0.0), 1.0)
         return math.atan(math.tan(eps0) * ratio)
+
+    def _altitude_guard(self, f_d: np.ndarray, imu: ImuSample, q: np.ndarray, info: dict) -> np.ndarray:
+        """f_d with its vertical part bounded to the floor / ceiling (altitude.py); unknown height:
+        unchanged (info says so)."""
+        g = self.cfg.altitude
+        h, src = altitude.height_above_ground_m(getattr(imu, "z_ned_m", None), getattr(imu, "distance_bottom_m", None),
+                                                tilt_rad(q))
+        vz = getattr(imu, "vz_ned_mps", None)
+        info["height_m"], info["height_source"] = h, src
+        if h is None:
+            info["altitude_guard"] = "no height"
+            return f_d
+        v_up = -float(vz) if vz is not None and math.isfinite(vz) else 0.0
+        lo, hi = altitude.vertical_accel_bounds(h, v_up, g.floor_m, g.ceiling_m, g.brake_accel_mps2,
+                                                g.velocity_gain_per_s)
+        f_b, acted = altitude.bound_vertical_force(f_d, self.cfg.mass_kg, lo, hi)
+        info.update({"a_up_min_mps2": lo, "a_up_max_mps2": hi, "altitude_guard": "bounding" if acted else "clear"})
+        return f_b
 
     # ------------------------------------------------------------------ the step
     def step(self, estimate: TargetEstimate | None, imu: ImuSample, t_s: float) -> AttitudeThrust:
@@ -258,6 +276,7 @@ class VisualController:
             f_d = law.desired_force_level(cfg.mass_kg, psi, a)
         else:
             f_d = law.desired_force(cfg.mass_kg, R_enu, a)
+        f_d = self._altitude_guard(f_d, imu, q, info)
         f_lim = law.limit_force_tilt(f_d, math.radians(cfg.tilt_max_deg), mass_kg=cfg.mass_kg)
         # the forward (heading) acceleration actually commanded, for the box-free speed bound
         self.standoff.observe_accel(t_s, (math.cos(psi) * f_lim[0] + math.sin(psi) * f_lim[1]) / cfg.mass_kg)

@@ -110,6 +110,8 @@ class AutopilotLink:
         self.attitude_q = Latest(clock)  # mavsdk Quaternion
         self.rates = Latest(clock)  # AngularVelocityBody
         self.imu_raw = Latest(clock)  # Imu (HIGHRES_IMU)
+        self.pos_vel = Latest(clock)  # PositionVelocityNed (LOCAL_POSITION_NED)
+        self.distance = Latest(clock)  # DistanceSensor (DISTANCE_SENSOR), when PX4 has one
         self.flight_mode_h = Latest(clock)  # FlightMode (polled; t_s = when it last changed)
         self.armed_h = Latest(clock)  # bool (polled)
         self.connected_h = Latest(clock)  # bool (polled)
@@ -146,6 +148,8 @@ class AutopilotLink:
             tp.subscribe_attitude_quaternion(self.attitude_q.set),
             tp.subscribe_attitude_angular_velocity_body(self.rates.set),
             tp.subscribe_imu(self.imu_raw.set),
+            tp.subscribe_position_velocity_ned(self.pos_vel.set),  # the altitude guard's height and climb rate
+            tp.subscribe_distance_sensor(self.distance.set),
         ]
         # Flight mode, armed and connection state are POLLED (MAVSDK's cached values): their
         # callbacks fire on change only, and MAVSDK drops callbacks when Python lags ("a
@@ -222,8 +226,18 @@ class AutopilotLink:
                 g = raw.angular_velocity_frd
                 gyro = np.array([g.forward_rad_s, g.right_rad_s, g.down_rad_s], float)
                 t = self.imu_raw.t_s
+        z = vz = dist = None
+        now = self.clock.now()
+        pv = self.pos_vel.value
+        if pv is not None and self.pos_vel.age_s(now) <= self.cfg.telemetry_stale_s:
+            z, vz = float(pv.position.down_m), float(pv.velocity.down_m_s)
+        ds = self.distance.value
+        if ds is not None and self.distance.age_s(now) <= self.cfg.telemetry_stale_s:
+            d = float(ds.current_distance_m)
+            if math.isfinite(d) and float(ds.minimum_distance_m) <= d <= float(ds.maximum_distance_m):
+                dist = d
         return ImuSample(t_s=t, gyro_frd_radps=gyro, q_frd_to_ned=np.array([q.w, q.x, q.y, q.z], float),
-                         accel_frd_mps2=accel)
+                         accel_frd_mps2=accel, z_ned_m=z, vz_ned_mps=vz, distance_bottom_m=dist)
 
     def imu_autopilot_t_s(self) -> float | None:
         """The autopilot's timestamp (s since its boot) of the newest HIGHRES_IMU, for latency checks."""
