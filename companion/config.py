@@ -144,6 +144,12 @@ class TrackerConfig(_Section):
     # template_lead_patience_s, and then only at reacquire_score_min (appearance-gated re-detection).
     template_lead: bool = False
     template_lead_patience_s: NonNeg = 0.5
+    # Beyond the paper: the learned-online layer (companion/tracking/learned.py), a correlation filter
+    # on the backbone's features of a search window.  It scores boxes (lambda_dcf * IOU(b_dcf, b)),
+    # places the box, and decides the state: TRACKING only while its correlation peak is at least
+    # dcf_confidence_min of its running mean on this target (else COASTING).  lambda_dcf = 0: off.
+    lambda_dcf: NonNeg = 0.0
+    dcf_confidence_min: Unit = 0.5
     # lambda_ekf when the tracker has had no gyro (None = lambda_ekf): on video without rate input
     # the constant-velocity prediction alone is a weak cue (companion eval --ablation shows it).
     lambda_ekf_no_gyro: NonNeg | None = None

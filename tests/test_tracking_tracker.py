@@ -165,3 +165,38 @@ def test_click_inside_a_tiny_far_target_starts_on_it():
     assert b[0] <= 807.0 <= b[0] + b[2] and b[1] <= 415.0 <= b[1] + b[3]
     ix = max(0.0, min(b[0] + b[2], 811) - max(b[0], 803)) * max(0.0, min(b[1] + b[3], 419) - max(b[1], 411))
     assert ix / (b[2] * b[3] + 64 - ix) >= 0.5, b
+
+
+def _textured(rng, h, w, blur=7):
+    import cv2
+
+    return cv2.GaussianBlur(rng.integers(0, 255, (h, w, 3)).astype(np.uint8), (blur, blur), 0)
+
+
+def test_learned_layer_follows_the_target_and_coasts_when_it_is_gone():
+    """The learned-online layer (a correlation filter on the backbone's features) carries the
+    target with no proposal at all, and its confidence says when the target has left: the state is
+    TRACKING while it is there and not once it is gone (no box reported on the background)."""
+    rng = np.random.default_rng(4)
+    bg = _textured(rng, 360, 480, 15)
+    patch = _textured(rng, 48, 40, 3)
+    cfg = TrackerConfig(lambda_dcf=3.0)
+    tr = Tracker(cfg, None, refiner=None)
+    assert tr.learned is not None
+
+    def frame(k, visible=True):
+        img = bg.copy()
+        if visible:
+            x = 150 + 4 * k
+            img[150:198, x:x + 40] = patch
+        return img
+
+    none = lambda k: _dets(k / 10, k, np.zeros((0, 4)), size=(480, 360))  # noqa: E731
+    est = tr.select_box(np.array([150.0, 150.0, 40.0, 48.0]), none(0), image_bgr=frame(0))
+    assert est.state == TrackState.TRACKING
+    for k in range(1, 15):
+        est = tr.update(none(k), image_bgr=frame(k))
+        assert est.state == TrackState.TRACKING, k
+        assert abs(est.box_xywh_px[0] - (150 + 4 * k)) < 8 and abs(est.box_xywh_px[1] - 150) < 8, (k, est.box_xywh_px)
+    states = [tr.update(none(k), image_bgr=frame(k, visible=False)).state for k in range(15, 25)]
+    assert TrackState.TRACKING not in states[2:], states

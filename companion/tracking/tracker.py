@@ -40,6 +40,7 @@ import numpy as np
 
 from companion.frames import PinholeCamera
 from companion.messages import Detections, TargetEstimate, TrackState
+from companion.tracking.choice import Choice
 from companion.tracking.click import click_start
 from companion.tracking.ekf import BoxEkf
 from companion.tracking.memory import AppearanceMemory
@@ -55,16 +56,17 @@ def _box_or_none(b) -> np.ndarray | None:
     return a
 
 
-class Tracker:
-    """``Tracker(cfg: TrackerConfig, camera: PinholeCamera | None, refiner="auto")``.
+class Tracker(Choice):
+    """``Tracker(cfg: TrackerConfig, camera: PinholeCamera | None, refiner="auto", learned="auto")``.
 
-    ``refiner="auto"`` builds the profile's template layer (None when it is off).  The layer only
-    acts when the caller passes the frame (``select_point/select_box/update(..., image_bgr=...)``).
+    ``refiner="auto"`` builds the profile's template layer (None when it is off), ``learned="auto"``
+    its learned-online layer (``lambda_dcf > 0``).  Both only act when the caller passes the frame
+    (``select_point/select_box/update(..., image_bgr=...)``).
     """
 
     concurrent_predict = True  # predict() never waits for the pixel work of update()/select_*()
 
-    def __init__(self, cfg, camera: PinholeCamera | None = None, refiner="auto"):
+    def __init__(self, cfg, camera: PinholeCamera | None = None, refiner="auto", learned="auto"):
         self.cfg = cfg
         self.camera = camera
         if isinstance(refiner, str) and refiner == "auto":
@@ -72,6 +74,13 @@ class Tracker:
 
             refiner = build_template_layer(cfg)
         self.refiner = refiner
+        if isinstance(learned, str) and learned == "auto":
+            learned = None
+            if getattr(cfg, "lambda_dcf", 0.0) > 0:
+                from companion.tracking.learned import DeepDcf
+
+                learned = DeepDcf()
+        self.learned = learned  # the learned-online layer (DeepDcf) or None
         self._lock = threading.Lock()  # the filter state: held for sub-ms sections only
         # Called under the state lock at the instant each call takes effect, as
         # ``call_hook(op, estimate, **args)``: a recorder sees the calls in the order in which they
@@ -100,6 +109,7 @@ class Tracker:
         self._disp = np.zeros(2)  # cumulative predicted (x, y) motion of the box, px
         self._hist: collections.deque = collections.deque(maxlen=1024)  # (t_s, _disp) after each predict
         self._disagree_since: float | None = None  # template-led: first frame with no agreeing proposal
+        self._candidate: np.ndarray | None = None  # learned layer: a re-detection the filter checks next frame
 
     def _estimate(self, t_s: float | None = None) -> TargetEstimate:
         t = float(t_s if t_s is not None else (self._t if self._t is not None else 0.0))
@@ -126,10 +136,14 @@ class Tracker:
 
     def _start_refiner(self, image, box, gen: int) -> None:
         """Outside the state lock, under ``_pix_lock``: the template layer's (slow) initialisation."""
+        self._pending_learn = None
+        if self.learned is not None:
+            self.learned.reset()  # never locate with the previous target's model
+            if image is not None and box is not None and gen == self._gen:
+                self.learned.start(image, box)
         if self.refiner is None:
             return
-        self.refiner.ready = False  # never locate with the previous target's model
-        self._pending_learn = None
+        self.refiner.ready = False
         if image is not None and box is not None and gen == self._gen:
             self.refiner.start(image, box)
 
@@ -270,36 +284,43 @@ class Tracker:
                 # state changes exactly where the call hook records them and a replay re-issuing the
                 # recorded calls integrates the filter over the same steps
                 use_tmpl = self.refiner is not None and image_bgr is not None and self.refiner.ready
+                use_dcf = self.learned is not None and image_bgr is not None and self.learned.ready
                 prior = None
-                if use_tmpl:
+                if use_tmpl or use_dcf:
                     if self.state != TrackState.TRACKING or self._last_box is None:
                         prior = self.ekf.box
                         prior[:2] -= self._motion_since(t)
                     else:
                         prior = self._last_box.copy()
+                # the learned layer looks where a re-detection was proposed (it confirms or not)
+                dcf_prior = self._candidate.copy() if self._candidate is not None else prior
                 gen = self._gen
             # Phase 2, unlocked: the template learns the previous frame's fused box (deferred to
             # here so that nothing runs after the commit: a recording's call order stays the order
             # in which the state changed), then layer 4, its own estimate of the box in this frame.
             pending, self._pending_learn = self._pending_learn, None
-            if pending is not None and self.refiner is not None and pending[0] == gen:
-                self.refiner.learn(pending[1], pending[2])
+            if pending is not None and pending[0] == gen:
+                if self.refiner is not None and pending[1] is not None:
+                    self.refiner.learn(pending[1], pending[2])
+                if self.learned is not None:
+                    self.learned.learn(pending[2])  # on the features it kept from that frame's window
             tmpl_box, tmpl_conf = (None, 0.0)
             if use_tmpl:
                 image_bgr = np.array(image_bgr, copy=True)  # kept for the deferred learn: the camera may reuse its buffer
                 tmpl_box, tmpl_conf = self.refiner.locate(image_bgr, prior)
+            dcf_res = self.learned.locate(image_bgr, dcf_prior) if use_dcf else None
             with self._lock:  # phase 3: association + EKF update, atomic
                 if gen != self._gen or self.state == TrackState.IDLE:
                     est = self._estimate(t)  # released / re-selected meanwhile: drop this frame
                 else:
-                    est, learn_box = self._commit(detections, t, tmpl_box, tmpl_conf, use_tmpl)
+                    est, learn_box = self._commit(detections, t, tmpl_box, tmpl_conf, use_tmpl, dcf_res)
                     if learn_box is not None:  # learnt at the start of the next update (or never, on a reset)
-                        self._pending_learn = (gen, image_bgr, learn_box)
+                        self._pending_learn = (gen, image_bgr if use_tmpl else None, learn_box)
                 self._hook("update", est, detections=detections, img=image_bgr is not None)
             return est
 
-    def _commit(self, detections: Detections, t: float, tmpl_box, tmpl_conf: float, use_tmpl: bool):
-        """Under the state lock: score, choose, fuse; returns (estimate, box for the template to learn)."""
+    def _commit(self, detections: Detections, t: float, tmpl_box, tmpl_conf: float, use_tmpl: bool, dcf_res=None):
+        """Under the state lock: score, choose, fuse; returns (estimate, box for the layers to learn)."""
         cfg = self.cfg
         self._advance(t, self._gyro)
         lag = self._motion_since(t)  # the state is ahead of this frame: compare and fuse at t
@@ -327,33 +348,10 @@ class Tracker:
             factor = 0.0
         gate = centre_gate(boxes, pred, factor) if len(boxes) else np.zeros(0, bool)
         s = np.where(gate, s, -np.inf)
-        thr = cfg.accept_score_min if self.state == TrackState.TRACKING else cfg.reacquire_score_min
-        lead = (use_tmpl and getattr(cfg, "template_lead", False) and self.state == TrackState.TRACKING
-                and tmpl_box is not None and tmpl_conf >= cfg.template_min_conf)
-        if lead and len(boxes):
-            # Template-led: a proposal that disagrees with a confident template is a distractor until
-            # the template has found no support for the patience time; then it must re-acquire.
-            agree = iou_one_to_many(tmpl_box, boxes) >= cfg.template_fuse_min_iou
-            ds = self._disagree_since
-            if ds is None or t - ds <= cfg.template_lead_patience_s:
-                s = np.where(agree, s, -np.inf)
-            else:
-                s = np.where(agree | (s >= cfg.reacquire_score_min), s, -np.inf)
-        best = int(np.argmax(s)) if len(s) else -1
-        chosen = None
-        if best >= 0 and np.isfinite(s[best]) and s[best] >= thr:
-            chosen = boxes[best].copy()
-            self._score = float(s[best])
-        self.last_terms = {k: (v[best] if best >= 0 and len(v) else 0.0) for k, v in terms.items()}
-        from_proposal = chosen is not None
-        if not lead or from_proposal:  # a chosen proposal (agreeing, or a re-acquisition) ends the wait
-            self._disagree_since = None
-        elif self._disagree_since is None:
-            self._disagree_since = t
-        if use_tmpl:
-            chosen = self.refiner.fuse(chosen, tmpl_box, tmpl_conf, self.state == TrackState.TRACKING)
-            if chosen is not None and not from_proposal:
-                self._score = float(tmpl_conf)
+        if dcf_res is not None:
+            chosen, best, from_proposal = self._choose_learned(boxes, s, terms, dcf_res, tmpl_box, tmpl_conf, use_tmpl)
+        else:
+            chosen, best, from_proposal = self._choose(boxes, s, terms, t, tmpl_box, tmpl_conf, use_tmpl)
         if chosen is None:
             if self.state == TrackState.TRACKING:
                 self.state = TrackState.COASTING
@@ -376,4 +374,4 @@ class Tracker:
         self._t_update = t
         self._frame_seq = int(detections.frame_seq)
         self.state = TrackState.TRACKING
-        return self._estimate(t), (chosen.copy() if use_tmpl else None)
+        return self._estimate(t), (chosen.copy() if use_tmpl or dcf_res is not None else None)
