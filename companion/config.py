@@ -271,9 +271,22 @@ class SafetyConfig(_Section):
     command_max_age_s: Pos = 0.1  # a command older than this is never sent: hand back to PX4
     offboard_request: Literal["auto", "pilot"] = "auto"  # "pilot": wait for the pilot to switch
     pre_offboard_stream_s: Pos = 1.5  # stream setpoints this long before asking for OFFBOARD
-    level_out_s: NonNeg = 1.0  # on LOST: level at hover thrust this long, then hand back
+    level_out_s: NonNeg = 1.0  # the loss sequence's "hold": level at hover thrust this long
+    # After the tracker's coast_timeout_s (LOST), in order: "hold" (level at hover thrust for
+    # level_out_s, optional, first), then one way out of OFFBOARD: "handback" (offboard stop ->
+    # PX4 HOLD), "land" (PX4 LAND) or "rtl" (PX4 RTL).  A refused LAND / RTL falls back to HOLD.
+    target_lost_sequence: list[Literal["hold", "handback", "land", "rtl"]] = ["hold", "handback"]
     arm: bool = False  # arm the vehicle before OFFBOARD (the simulator does; a real drone: pilot)
     exit_when_done: bool = False  # after hand-back, exit instead of waiting for a new prompt
+
+    @model_validator(mode="after")
+    def _loss_sequence_ends_out_of_offboard(self) -> "SafetyConfig":
+        seq = self.target_lost_sequence
+        exits = [x for x in seq if x != "hold"]
+        if len(exits) != 1 or seq[-1] == "hold" or seq.count("hold") > 1 or (seq.count("hold") and seq[0] != "hold"):
+            raise ValueError('target_lost_sequence: an optional "hold" first, then exactly one of "handback", '
+                             f'"land", "rtl" (never an endless hover in OFFBOARD), not {seq}')
+        return self
 
 
 class PromptConfig(_Section):

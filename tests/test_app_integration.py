@@ -341,3 +341,20 @@ async def test_arm_first_on_the_ground(tmp_path):
         off = h.mock.mode_requests("OFFBOARD")
         assert arm and arm[0]["result"] == 0 and arm[0]["params"][0] == 1.0
         assert arm[0]["t_s"] < off[0]["t_s"] and h.app.link.armed
+
+
+@pytest.mark.parametrize("then,cmd_id", [("LAND", 21), ("RTL", 20)])
+async def test_loss_policy_land_and_rtl_reach_px4_through_mavsdk(tmp_path, then, cmd_id):
+    """The target-loss policy's way out (safety.target_lost_sequence "land" / "rtl"): the link stops
+    sending, then MAVSDK's action land / return_to_launch reaches the mock, which leaves OFFBOARD."""
+    async with Harness(tmp_path) as h:
+        await h.engage()
+        res = await h.app.link.stop_offboard(then=then)
+        t_cmd = time.monotonic()
+        assert res.ok, res.reason
+        await _until(lambda: h.mock.control(cmd="state")["mode"] in ({then, "LAND"}), 3.0, f"PX4 in {then}")
+        reqs = [r for r in h.mock.records() if r["kind"] == "command" and r.get("mode_requested") == then]
+        assert reqs and reqs[0]["result"] == 0 and reqs[0]["command"] in (cmd_id, 176), reqs
+        await asyncio.sleep(0.3)
+        assert not [r for r in h.mock.setpoints() if r["t_s"] > t_cmd + 0.05]  # nothing sent after it
+        await _until(lambda: h.app.state.value == "WAITING_FOR_TARGET", 3.0, "the app to yield")

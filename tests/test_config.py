@@ -62,6 +62,10 @@ BAD = {
     "standoff_accel_field_gone": ("[controller.standoff]\naccel_max_mps2 = 2.0\n",
                                   "controller.standoff.accel_max_mps2: unknown key"),
     "standoff_gains_gone": ("[controller.standoff]\nkp_phi = 0.01\n", "controller.standoff.kp_phi: unknown key"),
+    "lost_sequence_empty": ("[safety]\ntarget_lost_sequence = []\n", "safety: Value error, target_lost_sequence"),
+    "lost_sequence_hover_forever": ('[safety]\ntarget_lost_sequence = ["hold"]\n', "never an endless hover"),
+    "lost_sequence_two_exits": ('[safety]\ntarget_lost_sequence = ["land", "rtl"]\n', "exactly one of"),
+    "lost_sequence_unknown": ('[safety]\ntarget_lost_sequence = ["hover"]\n', "safety.target_lost_sequence.0"),
     # every field of the selected mode acts: the paper mode would ignore indoor's stand-off tuning
     "paper_mode_ignores_standoff": ('[controller]\nmode = "paper"\n',
                                     'controller: Value error, controller.mode = "paper" ignores controller.standoff.'),

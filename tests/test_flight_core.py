@@ -395,3 +395,56 @@ def test_the_core_is_deterministic():
         out = [kinds(s) for s in f.run(PROF.safety.level_out_s + 0.2)]
         return out, f.core.counters.as_dict(), f.core.state
     assert fly() == fly()
+
+
+# ------------------------------------------------------------------ the target-loss policy
+@pytest.mark.parametrize("seq,then,level_out", [
+    (["hold", "handback"], "HOLD", True), (["handback"], "HOLD", False), (["hold", "land"], "LAND", True),
+    (["land"], "LAND", False), (["hold", "rtl"], "RTL", True), (["rtl"], "RTL", False),
+])
+def test_target_loss_follows_the_configured_sequence(seq, then, level_out):
+    f = Flight(**{"safety.target_lost_sequence": seq})
+    f.engage()
+    f.track = TrackState.LOST
+    s = f.tick()
+    assert f.core.state in (S.LOST, S.HANDING_BACK)
+    steps = [s] + f.run(PROF.safety.level_out_s + 0.05)
+    stops = [a for st in steps for a in of(st, C.StopOffboard)]
+    assert len(stops) == 1 and stops[0].then == then and stops[0].purpose == "handback"
+    first = next(i for i, st in enumerate(steps) if of(st, C.StopOffboard))
+    sent = [a for st in steps[:first + 1] for a in of(st, C.Send)]
+    if level_out:  # level at hover for level_out_s, then out of OFFBOARD
+        assert first * DT == pytest.approx(PROF.safety.level_out_s, abs=2 * DT)
+        assert sent and all(a.command.source == "level-out" for a in sent)
+    else:  # straight out
+        assert first == 0 and not sent
+    assert not any(of(st, C.Send) for st in steps[first + 1:])  # never a setpoint after it
+    f.tick(events=[C.HoldResult(True, "SUCCESS", "handback")])
+    assert f.core.state == S.WAITING_FOR_TARGET and not f.core.engaged
+
+
+@pytest.mark.parametrize("then", ["land", "rtl"])
+def test_a_refused_land_or_rtl_still_leaves_offboard_to_hold(then):
+    f = Flight(**{"safety.target_lost_sequence": [then]})
+    f.engage()
+    f.track = TrackState.LOST
+    s = f.tick()
+    assert of(s, C.StopOffboard)[0].then == then.upper()
+    s = f.tick(events=[C.HoldResult(False, "DENIED", "handback")])
+    assert [a.then for a in of(s, C.StopOffboard)] == ["HOLD"] and f.core.state == S.HANDING_BACK
+    assert f.core.counters.handback_failures == 1
+    f.tick(events=[C.HoldResult(True, "SUCCESS", "handback")])
+    assert f.core.state == S.WAITING_FOR_TARGET and not f.core.engaged
+
+
+def test_coasting_ends_in_the_loss_policy_never_an_endless_hover():
+    """The tracker coasts, then reports LOST: OFFBOARD always ends, whatever the sequence."""
+    for seq in (["hold", "handback"], ["land"]):
+        f = Flight(**{"safety.target_lost_sequence": seq})
+        f.engage()
+        f.track = TrackState.COASTING
+        f.run(1.0)
+        assert f.core.state == S.COASTING
+        f.track = TrackState.LOST
+        steps = f.run(PROF.safety.level_out_s + 0.1)
+        assert any(of(st, C.StopOffboard) for st in steps) and f.core.state == S.HANDING_BACK

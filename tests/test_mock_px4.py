@@ -117,3 +117,21 @@ def test_hold_arm_and_control_channel(peer):
     assert json.loads(data)["ok"] is False
     st = mock.control(cmd="state")
     assert st["armed"] and not st["heartbeat"] and st["position_ned_m"][2] < -1.0
+
+
+def test_land_and_return_to_launch_commands(peer):
+    """MAVSDK's action land / return_to_launch (the target-loss policy's LAND / RTL): the mock
+    switches mode as PX4 does; RTL flies back above the start point, then lands."""
+    gcs, mock, _ = peer
+    assert cmd(gcs, m.MAV_CMD_NAV_RETURN_TO_LAUNCH) == m.MAV_RESULT_ACCEPTED
+    assert mock.control(cmd="state")["mode"] in ("RTL", "LAND")  # the start point is home: lands at once
+    assert cmd(gcs, m.MAV_CMD_NAV_LAND, 0, 0, 0, float("nan")) == m.MAV_RESULT_ACCEPTED
+    assert mock.control(cmd="state")["mode"] == "LAND"
+    hb = None
+    for _ in range(20):
+        hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+        if hb is not None and hb.custom_mode == (4 << 16 | 6 << 24):
+            break
+    assert hb is not None and hb.custom_mode == (4 << 16 | 6 << 24)  # AUTO.LAND reported
+    reqs = [r for r in mock.records() if r["kind"] == "command" and r["command"] in (20, 21)]
+    assert [r["mode_requested"] for r in reqs] == ["RTL", "LAND"]

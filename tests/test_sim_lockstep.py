@@ -86,3 +86,18 @@ def test_companion_sim_flies_lockstep_by_default(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "companion", "sim", "--clock", "realtime", "--latency", "measured"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "lockstep's" in bad.stdout
+
+
+@pytest.mark.slow
+def test_target_loss_lands_through_px4_when_the_profile_says_so(tmp_path):
+    """occlusion, seed 1, the true box: the runner passes behind the hedge and the app loses it
+    (COASTING -> LOST); with target_lost_sequence = ["hold", "land"] PX4 lands the vehicle (LAND,
+    then disarmed on the ground) instead of holding it in the air."""
+    rep = fly(None, "occlusion", 1, perception="oracle", video=False, duration_s=12.0, out_dir=tmp_path,
+              overrides={"safety.target_lost_sequence": ["hold", "land"]}, **SMALL, **QUIET)
+    px4 = [json.loads(x) for x in (tmp_path / "px4.jsonl").read_text().splitlines()]
+    modes = [r["to"] for r in px4 if r.get("kind") == "mode"]
+    assert modes[:2] == ["OFFBOARD", "LAND"], modes
+    truth = [json.loads(x) for x in (tmp_path / "truth.jsonl").read_text().splitlines()]
+    last = [r for r in truth if r["kind"] == "truth"][-1]
+    assert last["on_ground"] and not rep["crashed"] and rep["end_state"]["px4_mode"] == "HOLD"  # landed, disarmed

@@ -24,9 +24,11 @@ What the core promises (the app's safety rules, states in :mod:`companion.app.st
 * Every command is sanitised (finite, unit q, tilt and thrust limits) before it becomes a
   :class:`Send`; a source that raises or returns garbage ends in a hand-back.
 * Lost heartbeat, stale or non-finite telemetry, no telemetry to command from, a watchdog trip, a
-  rejected command, the operator's release, the target lost after the level-out: stop sending
-  FIRST (:class:`DisableCommanding`), then ask PX4 for HOLD (:class:`StopOffboard`) only when
-  OFFBOARD is ours.  The pilot (or PX4's failsafe) leaving OFFBOARD: yield, never request a mode.
+  rejected command, the operator's release, the target lost: stop sending FIRST
+  (:class:`DisableCommanding`), then ask PX4 for HOLD (:class:`StopOffboard`) only when OFFBOARD
+  is ours.  A lost target follows ``safety.target_lost_sequence``: an optional level-out
+  ("hold", ``level_out_s``), then HOLD, LAND or RTL (a refused LAND / RTL: HOLD); never an
+  endless hover in OFFBOARD.  The pilot (or PX4's failsafe) leaving OFFBOARD: yield, never request a mode.
 * Stop (:meth:`shutdown`): hand back if engaged, then DONE.
 """
 
@@ -94,6 +96,7 @@ class FlightCore:
         self._start_requested = False
         self._arm_pending = False
         self._hold_pending: str | None = None  # purpose of the StopOffboard in flight
+        self._hold_then = "HOLD"  # and the mode it asks for
         self._handback_reason = ""
         self._last_mode = "UNKNOWN"
         self._acts: list = []
@@ -165,9 +168,10 @@ class FlightCore:
         if new in (S.WAITING_FOR_TARGET, S.HANDING_BACK, S.DONE):
             self._settled = True
 
-    def _hold(self, purpose: str, timeout_s: float | None = None) -> None:
+    def _hold(self, purpose: str, timeout_s: float | None = None, then: str = "HOLD") -> None:
         self._hold_pending = purpose
-        self._do(StopOffboard(purpose, timeout_s))
+        self._hold_then = then
+        self._do(StopOffboard(purpose, timeout_s, then))
 
     # ------------------------------------------------------------------ events
     def _event(self, now: float, ev) -> None:
@@ -219,6 +223,12 @@ class FlightCore:
     def _hold_result(self, ev: HoldResult) -> None:
         self._hold_pending = None
         if ev.purpose == "cleanup":
+            return
+        if not ev.ok and ev.purpose == "handback" and self._hold_then != "HOLD":
+            # PX4 refused LAND / RTL (no position estimate, no home): still leave OFFBOARD, to HOLD
+            self.counters.handback_failures += 1
+            log.error("PX4 refused %s (%s): offboard stop -> HOLD instead", self._hold_then, ev.reason)
+            self._hold("handback")
             return
         if not ev.ok:
             self.counters.handback_failures += 1
@@ -284,6 +294,10 @@ class FlightCore:
             if track in (TrackState.LOST, TrackState.IDLE):
                 self._lost_t = now
                 self._level_out.reset()
+                if safety.target_lost_sequence[0] != "hold":
+                    self._transition(S.LOST, f"target {track.value}")
+                    self._lost_exit()
+                    return
                 self._transition(S.LOST, f"target {track.value}: level at hover for {safety.level_out_s:g} s")
                 self._command(self._level_out, est, imu, now)
                 return
@@ -294,9 +308,16 @@ class FlightCore:
             self._command(self.command_source, est, imu, now)
         elif st == S.LOST:
             if now - self._lost_t >= safety.level_out_s:
-                self._begin_handback("target lost: level-out done")
+                self._lost_exit("level-out done")
             else:
                 self._command(self._level_out, est, imu, now)
+
+    def _lost_exit(self, after: str = "") -> None:
+        """The loss sequence's way out of OFFBOARD (safety.target_lost_sequence[-1])."""
+        how = self.profile.safety.target_lost_sequence[-1]
+        then = {"handback": "HOLD", "land": "LAND", "rtl": "RTL"}[how]
+        reason = "target lost" + (f": {after}" if after else "")
+        self._begin_handback(reason if then == "HOLD" else f"{reason}: PX4 {then}", then=then)
 
     def _link_problem(self, link: LinkStatus, imu: ImuSample | None, count: bool = True) -> str | None:
         c = self.counters
@@ -382,8 +403,8 @@ class FlightCore:
         self._release_target()
         self._after_handback(reason)
 
-    def _begin_handback(self, reason: str, request_hold: bool = True) -> None:
-        """Stop commanding NOW, then offboard stop -> HOLD (when OFFBOARD is ours)."""
+    def _begin_handback(self, reason: str, request_hold: bool = True, then: str = "HOLD") -> None:
+        """Stop commanding NOW, then offboard stop -> HOLD, or LAND / RTL (when OFFBOARD is ours)."""
         self._do(DisableCommanding())
         self._cancel_start()
         if self.state in (S.HANDING_BACK, S.DONE):
@@ -394,7 +415,7 @@ class FlightCore:
         self._release_target()
         self._handback_reason = reason
         if request_hold and was_engaged:
-            self._hold("handback")
+            self._hold("handback", then=then)
         else:
             self.engaged = False
             self._after_handback(f"handed back to PX4 ({reason})")

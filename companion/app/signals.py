@@ -61,10 +61,12 @@ class Arm:
 
 @dataclass(frozen=True)
 class StopOffboard:
-    """Offboard stop -> PX4 HOLD; answer with :class:`HoldResult` of the same ``purpose``."""
+    """Leave OFFBOARD: offboard stop -> PX4 HOLD (``then = "HOLD"``), or ask PX4 for LAND / RTL;
+    answer with :class:`HoldResult` of the same ``purpose``."""
 
     purpose: str  # "handback" | "cleanup" (OFFBOARD granted after we gave up) | "shutdown"
     timeout_s: float | None = None
+    then: str = "HOLD"  # "HOLD" | "LAND" | "RTL"
 
 
 @dataclass(frozen=True)

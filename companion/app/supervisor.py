@@ -157,7 +157,7 @@ class App(FlightApp):
             elif isinstance(r, C.Arm):
                 self._spawn("arm", self.link.arm(), lambda res: C.ArmResult(res.ok, res.reason))
             elif isinstance(r, C.StopOffboard):
-                self._spawn(f"hold-{r.purpose}", self.link.stop_offboard(timeout_s=r.timeout_s),
+                self._spawn(f"hold-{r.purpose}", self.link.stop_offboard(timeout_s=r.timeout_s, then=r.then),
                             lambda res, p=r.purpose: C.HoldResult(res.ok, res.reason, p))
             elif isinstance(r, C.Finish):
                 self.request_stop(r.reason)

@@ -303,15 +303,23 @@ class AutopilotLink:
         return await self._await_result(self._off._plugin.start_async, OffboardResult.SUCCESS,
                                         self.cfg.command_timeout_s)
 
-    async def stop_offboard(self, timeout_s: float | None = None) -> CommandResult:
-        """Stop commanding, then offboard stop (PX4 -> HOLD)."""
+    async def stop_offboard(self, timeout_s: float | None = None, then: str = "HOLD") -> CommandResult:
+        """Stop commanding, then offboard stop (PX4 -> HOLD), and for ``then`` LAND / RTL MAVSDK's
+        action land / return_to_launch after it (offboard stop first: until it, MAVSDK itself keeps
+        re-sending our last setpoint)."""
+        from mavsdk.plugins.action import ActionResult
         from mavsdk.plugins.offboard import OffboardResult
 
         self.disable_commanding()
-        if self._off is None or self._closed:
+        if self._off is None or self._act is None or self._closed:
             return CommandResult(False, "link closed")
-        return await self._await_result(self._off._plugin.stop_async, OffboardResult.SUCCESS,
-                                        timeout_s or self.cfg.command_timeout_s)
+        timeout_s = timeout_s or self.cfg.command_timeout_s
+        res = await self._await_result(self._off._plugin.stop_async, OffboardResult.SUCCESS, timeout_s)
+        if then == "LAND":
+            return await self._await_result(self._act._plugin.land_async, ActionResult.SUCCESS, timeout_s)
+        if then == "RTL":
+            return await self._await_result(self._act._plugin.return_to_launch_async, ActionResult.SUCCESS, timeout_s)
+        return res
 
     def emergency_stop(self) -> CommandResult:
         """From any thread: stop commanding at once, then ask PX4 for HOLD (blocks up to MAVSDK's 2 s)."""

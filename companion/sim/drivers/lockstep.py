@@ -189,7 +189,7 @@ class LockstepFlight:
                 res = link.arm()
                 app.post(C.ArmResult(res.ok, res.reason))
             elif isinstance(r, C.StopOffboard):
-                res = link.stop_offboard(r.timeout_s)
+                res = link.stop_offboard(r.timeout_s, then=r.then)
                 app.post(C.HoldResult(res.ok, res.reason, r.purpose))
             elif isinstance(r, C.Finish):
                 self._stop(r.reason, now)

@@ -119,11 +119,12 @@ class DirectLink:
             return CommandResult(False, "link closed")
         return self._result(self.px4.request_mode("OFFBOARD", self.clock.now()))
 
-    def stop_offboard(self, timeout_s: float | None = None) -> CommandResult:
+    def stop_offboard(self, timeout_s: float | None = None, then: str = "HOLD") -> CommandResult:
+        """Stop commanding, then PX4 HOLD (offboard stop), LAND or RTL."""
         self.disable_commanding()
         if self._closed:
             return CommandResult(False, "link closed")
-        return self._result(self.px4.request_mode("HOLD", self.clock.now()))
+        return self._result(self.px4.request_mode(then, self.clock.now()))
 
     def emergency_stop(self) -> CommandResult:
         return self.stop_offboard()

@@ -12,8 +12,8 @@ What it reproduces (../shared/design/px4.md):
 * offboard loss: in OFFBOARD with no setpoint for ``COM_OF_LOSS_T`` s -> ``COM_OBL_RC_ACT``
   (position | altitude | hold | land);
 * arming: always accepted; disarming in the air is DENIED unless forced (21196);
-* in every mode but OFFBOARD a simple position controller holds (HOLD, POSCTL, ...) or descends
-  (LAND, then disarms on the ground);
+* in every mode but OFFBOARD a simple position controller holds (HOLD, POSCTL, ...), descends
+  (LAND, then disarms on the ground) or flies back above the start point and lands (RTL);
 * attitude: PX4's attitude controller (:mod:`companion.sim.px4.attitude`) with the table's gains,
   giving the vehicle a body-rate setpoint; thrust as sent (force = thrust / MPC_THR_HOVER * m g);
 * telemetry (:meth:`Px4Emulator.measure`): attitude, body rates and specific force with the
@@ -97,6 +97,7 @@ class Px4Emulator:
         s = vehicle.state()
         self._hold_pos = s.position_ned_m.copy()
         self._hold_yaw = euler_zyx_from_quat(s.q_frd_to_ned)[2]
+        self.home_ned_m = s.position_ned_m.copy()  # RTL flies back above it, then lands
 
     # ------------------------------------------------------------------ modes
     def set_mode(self, new: str, reason: str, t: float) -> None:
@@ -108,6 +109,8 @@ class Px4Emulator:
             s = self.vehicle.state()
             self._hold_pos = s.position_ned_m.copy()
             self._hold_yaw = euler_zyx_from_quat(s.q_frd_to_ned)[2]
+            if new == "RTL":  # back above home at the current height (PX4 climbs to RTL_RETURN_ALT first)
+                self._hold_pos[:2] = self.home_ned_m[:2]
         if self.on_mode_change is not None:
             self.on_mode_change(old, new)
 
@@ -190,6 +193,9 @@ class Px4Emulator:
         if self.mode == "LAND" and s.on_ground and self.armed:
             self.armed = False
             self.set_mode("HOLD", "landed", t)
+        if self.mode == "RTL" and np.linalg.norm(s.position_ned_m[:2] - self.home_ned_m[:2]) < 0.5 \
+                and np.linalg.norm(s.velocity_ned_mps[:2]) < 0.5:
+            self.set_mode("LAND", "rtl: home reached", t)
         for hook in self.hooks:
             hook(t, s, self.mode)
         return s

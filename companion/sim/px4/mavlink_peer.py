@@ -10,7 +10,7 @@ module is the transport, on the host's ``time.monotonic()``:
 * ATTITUDE 100 Hz, ATTITUDE_QUATERNION 50 Hz, HIGHRES_IMU 50 Hz (body FRD, zacc about -9.81 at
   rest), LOCAL_POSITION_NED 30 Hz, EXTENDED_SYS_STATE 5 Hz; MAV_CMD_SET_MESSAGE_INTERVAL (511,
   what MAVSDK's ``set_rate_*`` sends) is honoured up to ``1 / physics_dt``;
-* COMMAND_LONG / COMMAND_INT: 400 arm/disarm, 176 set mode, 511; 512 answers the messages it
+* COMMAND_LONG / COMMAND_INT: 400 arm/disarm, 176 set mode, 21 land, 20 return to launch, 511; 512 answers the messages it
   streams, every other command gets MAV_RESULT_UNSUPPORTED; every command is ACKed;
   SET_ATTITUDE_TARGET and SET_MODE go to the emulation.
 
@@ -186,6 +186,10 @@ class MockPx4:
             result = self.px4.request_arm(params[0] > 0.5, forced=abs(params[1] - 21196) < 0.5)
         elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
             want = mode_from_custom((int(params[1]) << 16) | (int(params[2]) << 24))
+            rec["mode_requested"] = want
+            result = self.px4.request_mode(want, t, rec)
+        elif cmd in (mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH):  # MAVSDK's action land / RTL
+            want = "LAND" if cmd == mavlink.MAV_CMD_NAV_LAND else "RTL"
             rec["mode_requested"] = want
             result = self.px4.request_mode(want, t, rec)
         elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
