@@ -378,6 +378,18 @@ def test_shutdown_while_engaged_hands_back_then_done():
     assert f.core.state == S.DONE
 
 
+def test_shutdown_during_an_unanswered_handback_asks_no_second_hold():
+    f = Flight()
+    f.engage()
+    f.link_kw = {"connected": False}
+    s = f.tick()
+    assert f.core.state == S.HANDING_BACK and [h.purpose for h in of(s, C.StopOffboard)] == ["handback"]
+    s = f.core.shutdown(f.t, "SIGTERM")  # the hand-back's answer never came (a dead link)
+    assert kinds(s) == ["DisableCommanding"] and f.core.state == S.HANDING_BACK
+    f.core.finish("SIGTERM")
+    assert f.core.state == S.DONE
+
+
 def test_shutdown_when_not_engaged_asks_nothing():
     f = Flight()
     f.tick()  # streaming, not engaged

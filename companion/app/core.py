@@ -136,7 +136,11 @@ class FlightCore:
         self._cancel_start()
         if self.engaged:
             self._transition(S.HANDING_BACK, f"{reason}: offboard stop -> HOLD")
-            self._hold("shutdown", SHUTDOWN_HOLD_TIMEOUT_S)
+            if self._hold_pending is None:
+                self._hold("shutdown", SHUTDOWN_HOLD_TIMEOUT_S)
+            else:  # MAVSDK is still re-sending that one: a second request could only add waiting
+                log.warning("stopping with the offboard stop (%s) unanswered: PX4's offboard-loss failsafe "
+                            "takes over if it never lands", self._hold_pending)
         return self._end()
 
     def finish(self, reason: str) -> Step:

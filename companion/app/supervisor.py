@@ -16,7 +16,11 @@ Safety (what the app promises; the decisions are :mod:`companion.app.core`'s):
   for HOLD, so MAVSDK's 20 Hz re-send of the last setpoint never keeps flying it.
 * Heartbeat loss, stale or non-finite telemetry, a command source that raises: stop commanding,
   hand back (offboard stop -> HOLD).  The pilot leaving OFFBOARD: yield, never switch back.
-* SIGTERM / SIGINT: hand back if engaged, destroy MAVSDK, ``run()`` returns 0 (well under 2 s).
+* SIGTERM / SIGINT (or :meth:`App.request_stop`), in every state: hand back if engaged, stop and
+  JOIN every thread the app started (ticker, watchdog, perception worker, camera), then MAVSDK
+  (plugins, then the instance), all within :data:`STOP_BUDGET_S` of the request; ``run()`` returns
+  0.  A thread that outlives its bounded join (a torch pass longer than the budget) is named in the
+  log; ``companion run`` then ends the process without interpreter finalization (see there).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import gc
 import logging
 import signal
 import threading
+import time
 
 from companion.app import core as C
 from companion.app.flight import FlightApp
@@ -36,6 +41,11 @@ from companion.io.autopilot import LinkError
 
 log = logging.getLogger("companion.app")
 S = FlightState
+
+# From the stop request to "everything we own has stopped": the hand-back (at most the core's
+# SHUTDOWN_HOLD_TIMEOUT_S on a dead link), the joins and MAVSDK's teardown; the process exits right
+# after, within the 2 s a stop may take (systemd's and the operator's expectation).
+STOP_BUDGET_S = 1.5
 
 
 class App(FlightApp):
@@ -48,12 +58,16 @@ class App(FlightApp):
         self._threads_stop = threading.Event()
         self._threads: list = []
         self._tasks: dict[str, asyncio.Task] = {}
+        self.stop_requested_t_s: float | None = None  # time.monotonic() of the first stop request
+        self.left_running: list[str] = []  # threads still alive after the teardown (their join timed out)
 
     # ------------------------------------------------------------------ public API
-    def request_stop(self, reason: str = "stop requested") -> None:
-        """Thread-safe: the loop hands back (if engaged) and ``run()`` returns."""
+    def request_stop(self, reason: str = "stop requested", t_s: float | None = None) -> None:
+        """Thread- and signal-handler-safe: the loop hands back (if engaged) and ``run()`` returns.
+        ``t_s``: when the request arrived (``time.monotonic()``; default now)."""
         if self._stop_reason is None:
             self._stop_reason = reason
+            self.stop_requested_t_s = time.monotonic() if t_s is None else t_s
         loop, ev = self._loop, self._stop_event
         if loop is not None and ev is not None and not loop.is_closed():
             loop.call_soon_threadsafe(ev.set)
@@ -105,7 +119,7 @@ class App(FlightApp):
     # ------------------------------------------------------------------ threads and the loop
     def _start_threads(self) -> None:
         wd = CommandWatchdog(self, self._threads_stop)
-        self._threads = [wd]
+        self._threads = [wd.thread]
         wd.start()
         if self.camera is not None:
             self.camera.start()
@@ -118,6 +132,7 @@ class App(FlightApp):
         dt = 1.0 / self.profile.controller.rate_hz
         ticker = Ticker(self.clock, self.profile.controller.rate_hz, self._loop,
                         lambda: self._threads_stop.is_set() or self._stop_event.is_set())
+        self._threads.insert(0, ticker.thread)
         ticker.start()
         stop_wait = asyncio.ensure_future(self._stop_event.wait())
         last = self.clock.now()
@@ -170,31 +185,54 @@ class App(FlightApp):
         self._tasks[name] = asyncio.ensure_future(run())
 
     # ------------------------------------------------------------------ the way out
+    def _left_s(self) -> float:
+        t0 = self.stop_requested_t_s if self.stop_requested_t_s is not None else time.monotonic()
+        return t0 + STOP_BUDGET_S - time.monotonic()
+
     async def _shutdown(self) -> None:
         reason = self._stop_reason or "shutdown"
+        if self.stop_requested_t_s is None:
+            self.stop_requested_t_s = time.monotonic()
+        log.info("stopping: %s", reason)
         handback = self._tasks.get("hold-handback")
-        if handback is not None and not handback.done():
+        if handback is not None and not handback.done():  # its answer, while the budget allows
             try:
-                await asyncio.wait_for(asyncio.shield(handback), 0.5)
+                await asyncio.wait_for(asyncio.shield(handback), max(0.0, self._left_s() - 0.5))
             except (asyncio.TimeoutError, Exception):
                 pass
         self.drain()  # a watchdog trip, say, that no tick took
         for r in self.apply(self.core.shutdown(self.clock.now(), reason)):
-            if isinstance(r, C.StopOffboard):  # awaited here: SIGTERM -> exit within 2 s, even on a dead link
-                res = await self.link.stop_offboard(timeout_s=r.timeout_s)
+            if isinstance(r, C.StopOffboard):  # awaited here: a dead link must not hold the exit up
+                timeout = max(0.05, min(r.timeout_s or 1.0, self._left_s() - 0.4))
+                res = await self.link.stop_offboard(timeout_s=timeout)
                 self.handle(C.HoldResult(res.ok, res.reason, r.purpose))
         self.link.disable_commanding()
         for name in ("start", "arm"):
             t = self._tasks.get(name)
             if t is not None and not t.done():
                 t.cancel()
+        t_handback = time.monotonic()
+        self._stop_threads()
+        t_threads = time.monotonic()
+        self.link.close(wait_s=max(0.05, self._left_s()))
+        t_link = time.monotonic()
+        self.left_running = [t.name for t in self._threads if t.is_alive()]
+        if self.left_running:
+            log.warning("still running after the stop budget: %s (the process ends without them)",
+                        ", ".join(self.left_running))
+        log.info("stopped %.3f s after the request (hand-back until %.3f s, threads joined %.3f s, MAVSDK %.3f s)",
+                 t_link - self.stop_requested_t_s, t_handback - self.stop_requested_t_s,
+                 t_threads - t_handback, t_link - t_threads)
+        self.apply(self.core.finish(reason))
+
+    def _stop_threads(self) -> None:
+        """Stop and join what we started, in order: the ticker and the watchdog (they poll the stop
+        flag every few ms), the perception worker (after its current frame), the camera."""
         self._threads_stop.set()
         for t in self._threads:
-            t.join(timeout=0.5)
+            t.join(timeout=max(0.0, self._left_s() - 0.2))
         if self.camera is not None:
             try:
                 self.camera.close()
             except Exception as e:
                 log.warning("camera close: %s", e)
-        self.link.close()
-        self.apply(self.core.finish(reason))

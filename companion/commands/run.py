@@ -2,12 +2,25 @@
 
 Exit codes: 0 after a clean stop (SIGTERM / SIGINT / done), 2 when it cannot start (bad profile,
 camera, weights, prompt, no autopilot) with a one-line reason on stderr, never a traceback.
+
+A stop (SIGTERM / SIGINT) is clean in every phase and ends the process within 2 s: during the
+start-up (profile, camera, torch, weights) it abandons the start; once the app exists it becomes
+:meth:`companion.app.App.request_stop` (hand back, join our threads, destroy MAVSDK); a second
+signal while stopping changes nothing.  The handler is installed once for the whole life of the
+process (``loop.add_signal_handler``'s removal would restore the default action, which kills the
+process, for a window in which a second signal can arrive).
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
+import os
+import signal
 import sys
+import time
+
+log = logging.getLogger("companion.run")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -47,17 +60,106 @@ def open_camera_source(source: str, cfg):
         raise StartupError(f"camera {s!r}: {e}") from None
 
 
+class _StopDuringStartUp(BaseException):
+    """Raised by the signal handler before the app exists (a BaseException: no ``except Exception``
+    on the way swallows it)."""
+
+
+class StopSignals:
+    """SIGTERM / SIGINT for ``companion run``.  The handler only records and forwards (no logging,
+    no I/O: it may interrupt the main thread anywhere, even inside a write to stderr)."""
+
+    def __init__(self):
+        self.app = None
+        self.phase = "starting"  # -> "flying" (the app exists) -> "stopping" (app.run returned)
+        self.name: str | None = None
+        self.t_s: float | None = None  # time.monotonic() of the first signal
+
+    def install(self) -> None:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._handle)
+
+    def wake_loop(self, loop) -> None:
+        """Make a signal wake ``loop`` at once.  The kernel may deliver it to any thread (MAVSDK's,
+        torch's); Python then runs the handler only when the main thread next runs bytecode, and
+        a main thread asleep in the selector (connecting: no timer for seconds) would not (a 1-4 s
+        delay measured).  CPython's signal wakeup fd is written from whichever thread got it: the
+        loop watches it, as ``loop.add_signal_handler`` does for its own handlers."""
+        import socket
+
+        r, w = socket.socketpair()
+        r.setblocking(False)
+        w.setblocking(False)
+        self._wake = (r, w)  # kept open for the life of the process
+
+        def drain() -> None:
+            try:
+                while r.recv(4096):
+                    pass
+            except (BlockingIOError, InterruptedError):
+                pass
+
+        loop.add_reader(r.fileno(), drain)
+        signal.set_wakeup_fd(w.fileno(), warn_on_full_buffer=False)
+
+    def _handle(self, signum, _frame) -> None:
+        if self.t_s is None:
+            self.name, self.t_s = signal.Signals(signum).name, time.monotonic()
+        if self.phase == "starting":
+            raise _StopDuringStartUp(self.name)
+        if self.phase == "flying" and self.app is not None:
+            self.app.request_stop(self.name, t_s=self.t_s)
+
+
+def end_process(code: int, stop: StopSignals) -> None:
+    """Flush everything, then end the process with ``code`` at once.
+
+    Everything we own is stopped and flushed by now (hand-back, threads joined within the stop
+    budget, MAVSDK destroyed, the recording closed).  What is left are threads we cannot join
+    in time or do not own: a perception pass in torch longer than the budget, torch's and MAVSDK's
+    native threads.  Interpreter finalization would stop a daemon thread that is inside C++ by
+    unwinding it (pthread_exit), which aborts the process ("terminate called without an active
+    exception", SIGABRT: pytorch#38228, CPython gh-87135) -- a failed unit and a core dump under
+    systemd.  ``os._exit`` skips finalization; nothing of ours needs it."""
+    if stop.t_s is not None:
+        log.info("exit %d: %.3f s after %s (received at monotonic %.6f)", code, time.monotonic() - stop.t_s,
+                 stop.name, stop.t_s)
+    for h in logging.getLogger().handlers + log.handlers:
+        try:
+            h.flush()
+        except Exception:
+            pass
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except Exception:
+            pass
+    os._exit(code)
+
+
 def run(args: argparse.Namespace) -> int:
-    import asyncio
-    import logging
-
-    from companion.config import ProfileError, load_profile
-
-    log = logging.getLogger("companion.run")
     if not logging.getLogger().handlers or logging.getLogger().level > logging.INFO:
         logging.getLogger("companion").setLevel(logging.INFO)
         if not logging.getLogger().handlers:
             logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    stop = StopSignals()
+    stop.install()
+    log.info("starting (pid %d)", os.getpid())
+    try:
+        code = _start_and_fly(args, stop)
+    except _StopDuringStartUp:
+        log.info("%s during start-up: not starting", stop.name)
+        code = 0
+    stop.phase = "stopping"
+    end_process(code, stop)
+    return code  # not reached
+
+
+def _start_and_fly(args: argparse.Namespace, stop: StopSignals) -> int:
+    import asyncio
+
+    from companion.config import ProfileError, load_profile
+
     try:
         profile = load_profile(args.profile)
     except ProfileError as e:
@@ -66,14 +168,23 @@ def run(args: argparse.Namespace) -> int:
         return 2
     from companion.pipeline import StartupError, build_app
 
+    camera = None
     try:
         camera = open_camera_source(profile.camera.source if args.camera is None else args.camera, profile.camera)
-        app = build_app(profile, camera=camera, prompt=args.prompt, connect_url=args.connect)
+        app = build_app(profile, camera=camera, prompt=args.prompt, connect_url=args.connect, handle_signals=False)
     except StartupError as e:
         print(f"companion run: {e}", file=sys.stderr)
         return 2
+    except _StopDuringStartUp:
+        if camera is not None:
+            camera.close()
+        raise
+    stop.app, stop.phase = app, "flying"
+    if stop.t_s is not None:  # a signal between build_app's return and the line above
+        app.request_stop(stop.name, t_s=stop.t_s)
 
     async def main() -> int:
+        stop.wake_loop(asyncio.get_running_loop())
         if args.no_operator and not (args.record or app.profile.record.enabled):
             return await app.run()
         try:

@@ -20,7 +20,13 @@ Promises
   20 Hz re-send of the last setpoint can never keep flying a stale command.
 * Offboard start / stop and arm use MAVSDK's ``*_async`` callbacks (never a blocked executor
   thread, so shutdown cannot hang on a lost link) with ``link.command_timeout_s``.
-* :meth:`close` destroys the plugins and the Mavsdk instance (idempotent).
+* No call of ours blocks a thread inside MAVSDK where a ``*_async`` form exists (rates, offboard,
+  arm, the watchdog's HOLD).  The one blocking call (a parameter read: the param plugin has no
+  async form) runs in a thread of its own and is counted in flight.
+* :meth:`close` destroys the plugins (their subscriptions first), then the Mavsdk instance, which
+  stops MAVSDK's own threads (idempotent).  Destroying MAVSDK under a call still in flight in
+  another thread would free what that call uses: ``close`` waits for it (bounded) and otherwise
+  leaves the instance to the process exit (``leaked``; ``companion run`` exits right after).
 """
 
 from __future__ import annotations
@@ -41,6 +47,11 @@ from companion.messages import AttitudeThrust, ImuSample
 log = logging.getLogger("companion.autopilot")
 _mavsdk_log = logging.getLogger("companion.mavsdk")
 _log_routed = False
+# The ctypes trampolines of one-shot ``*_async`` calls, kept past every destroy: a plugin's destroy
+# frees its own, but an answer (or MAVSDK's timeout) to a command still in flight arrives later and
+# would jump into freed memory (a SIGSEGV seen on a stop right after "requesting OFFBOARD").  A few
+# small objects per flight.
+_RETIRED_CALLBACKS: list = []
 
 
 class LinkError(Exception):
@@ -106,7 +117,7 @@ class AutopilotLink:
         self.clock = clock = clock or MONOTONIC
         self._mavsdk = None
         self._system = None
-        self._tel = self._off = self._act = None  # every plugin wrapper stays referenced
+        self._tel = self._off = self._act = self._param = None  # every plugin wrapper stays referenced
         self.attitude_q = Latest(clock)  # mavsdk Quaternion
         self.rates = Latest(clock)  # AngularVelocityBody
         self.imu_raw = Latest(clock)  # Imu (HIGHRES_IMU)
@@ -118,6 +129,10 @@ class AutopilotLink:
         self._cmd_lock = threading.Lock()
         self._commanding = False
         self._closed = False
+        self._busy = threading.Condition()  # blocking MAVSDK calls in flight in other threads
+        self._in_flight = 0
+        self.leaked = False  # close() left the Mavsdk instance to the process exit
+        self._waiters: set[threading.Event] = set()
         self.sent = 0
         self.last_sent_t_s = -math.inf
         self.send_errors = 0
@@ -162,12 +177,17 @@ class AutopilotLink:
         await self.set_rates(self.cfg.telemetry_rate_hz)
 
     async def set_rates(self, rate_hz: float) -> None:
-        calls = [self._tel.set_rate_attitude_quaternion, self._tel.set_rate_attitude_euler, self._tel.set_rate_imu]
-        res = await asyncio.gather(*(asyncio.wait_for(c(rate_hz), self.cfg.command_timeout_s + 1.0) for c in calls),
-                                   return_exceptions=True)
+        # The *_async forms: the asyncio wrappers would block executor threads inside MAVSDK for up
+        # to its 2 s timeout, which a stop during connect could neither cancel nor safely outlive.
+        from mavsdk.plugins.telemetry import TelemetryResult
+
+        tp = self._tel._plugin
+        calls = [tp.set_rate_attitude_quaternion_async, tp.set_rate_attitude_euler_async, tp.set_rate_imu_async]
+        res = await asyncio.gather(*(self._await_result(lambda cb, c=c: c(rate_hz, cb), TelemetryResult.SUCCESS,
+                                                        self.cfg.command_timeout_s) for c in calls))
         for c, r in zip(calls, res):
-            if isinstance(r, BaseException):
-                log.warning("telemetry %s(%g Hz) failed: %s", c.__name__, rate_hz, r)
+            if not r.ok:
+                log.warning("telemetry %s(%g Hz) failed: %s", c.__name__, rate_hz, r.reason)
 
     # ------------------------------------------------------------------ telemetry
     def _poll(self, holder: Latest, getter, default):
@@ -284,8 +304,11 @@ class AutopilotLink:
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
 
-        def done(result, _ud=None):
-            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(result))
+        def done(result, _ud=None):  # on MAVSDK's thread
+            try:
+                loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(result))
+            except RuntimeError:  # the loop is gone: nobody waits any more
+                pass
 
         start_async(done)
         try:
@@ -321,17 +344,34 @@ class AutopilotLink:
             return await self._await_result(self._act._plugin.return_to_launch_async, ActionResult.SUCCESS, timeout_s)
         return res
 
-    def emergency_stop(self) -> CommandResult:
-        """From any thread: stop commanding at once, then ask PX4 for HOLD (blocks up to MAVSDK's 2 s)."""
+    def emergency_stop(self, timeout_s: float | None = None) -> CommandResult:
+        """From any thread: stop commanding at once, then ask PX4 for HOLD (waits up to ``timeout_s``,
+        default ``link.command_timeout_s``, on an Event: never inside MAVSDK)."""
+        from mavsdk.plugins.offboard import OffboardResult
+
         self.disable_commanding()
         off = self._off
         if off is None or self._closed:
             return CommandResult(False, "link closed")
+        done = threading.Event()
+        out: list = []
+
+        def answered(result, _ud=None):
+            out.append(result)
+            done.set()
+
+        self._waiters.add(done)  # close() wakes it: a stop never waits on a link being torn down
         try:
-            off._plugin.stop()
-            return CommandResult(True, "SUCCESS")
-        except Exception as e:
+            off._plugin.stop_async(answered)
+            if not done.wait(self.cfg.command_timeout_s if timeout_s is None else timeout_s):
+                return CommandResult(False, "no answer")
+        except Exception as e:  # destroyed meanwhile
             return CommandResult(False, str(getattr(e, "result", e)))
+        finally:
+            self._waiters.discard(done)
+        if not out:
+            return CommandResult(False, "link closed")
+        return CommandResult(out[0] == OffboardResult.SUCCESS, getattr(out[0], "name", str(out[0])))
 
     async def arm(self) -> CommandResult:
         from mavsdk.plugins.action import ActionResult
@@ -341,13 +381,26 @@ class AutopilotLink:
         return await self._await_result(self._act._plugin.arm_async, ActionResult.SUCCESS, self.cfg.command_timeout_s)
 
     # ------------------------------------------------------------------ teardown
-    def close(self) -> None:
+    def close(self, wait_s: float = 1.0) -> None:
+        """Destroy the plugins, then MAVSDK (its threads stop).  Waits up to ``wait_s`` for blocking
+        calls in flight; past that the instance is left to the process exit (``leaked``)."""
         with self._cmd_lock:
             self._commanding = False
             if self._closed:
                 return
             self._closed = True
-        for p in (self._off, self._act, self._tel):
+        for ev in list(self._waiters):
+            ev.set()
+        with self._busy:
+            self._busy.wait_for(lambda: self._in_flight == 0, timeout=wait_s)
+            if self._in_flight:
+                self.leaked = True
+                log.warning("MAVSDK: %d blocking call(s) still in flight: the instance is left to the process exit",
+                            self._in_flight)
+                return
+        for p in (self._off, self._act, self._param, self._tel):
+            _RETIRED_CALLBACKS.extend(getattr(getattr(p, "_plugin", None), "_callbacks", ()))
+        for p in (self._off, self._act, self._param, self._tel):
             try:
                 if p is not None:
                     p.destroy()
