@@ -174,7 +174,9 @@ def test_run_refuses_an_empty_profile_at_start_up(tmp_path):
     f.write_bytes(b"")
     r = subprocess.run([sys.executable, "-m", "companion", "run", "--profile", str(f), "--camera", "none"], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and r.stderr.strip() == f"{f}: empty profile: it must set name or extends (a failed write leaves such a file)", r.stderr
+    assert r.returncode == 2 and r.stderr.strip().splitlines()[-1] == \
+        f"{f}: empty profile: it must set name or extends (a failed write leaves such a file)", r.stderr
+    assert "Traceback" not in r.stderr
 
 
 def test_paper_mode_profile_without_standoff_fields_validates_and_round_trips(tmp_path, capsys):
