@@ -362,7 +362,7 @@ if __name__ == "__main__":
     with tempfile.TemporaryDirectory() as d:
         out = run_stress(Path(d), a.runs, a.slots, a.perception_runs, a.seed)
     for r in out:
-        bad = r.rc != 0 or "terminate called" in r.stderr or (r.app_exit_s or 0) > 1.5
+        bad = r.rc != 0 or "terminate called" in r.stderr or (r.app_exit_s or 0) > 1.5 or bool(r.notes)
         print(f"{r.slot} {r.scenario:11s} {r.sig:7s} {r.state:20s} rc={r.rc} run={r.t_gone - r.t_start:.1f}s "
               f"hold={r.hold_after_signal} "
               f"recv->gone={r.exit_after_received_s if r.exit_after_received_s is None else round(r.exit_after_received_s, 3)} "
