@@ -39,6 +39,9 @@ def test_unit_runs_the_profile_and_is_hardened():
                         for d in devs)
     assert s["Service.CapabilityBoundingSet"] == [""]
     assert float(s["Service.TimeoutStopSec"][0]) >= 2.0  # the app needs < 2 s to hand back
+    # READY=1 / STATUS= / WATCHDOG=1 / STOPPING=1 from the main process (tests/test_sd_notify.py)
+    assert s["Service.Type"] == ["notify"] and s["Service.NotifyAccess"] == ["main"]
+    assert 1.0 <= float(s["Service.WatchdogSec"][0]) <= 10.0
     assert s["Install.WantedBy"] == ["multi-user.target"]
 
 

@@ -28,16 +28,19 @@ from __future__ import annotations
 import asyncio
 import gc
 import logging
+import math
 import signal
 import threading
 import time
 
 from companion.app import core as C
+from companion.app import service
 from companion.app.flight import FlightApp
 from companion.app.state import FlightState
 from companion.app.ticker import Ticker
 from companion.app.watchdog import CommandWatchdog
 from companion.io.autopilot import LinkError
+from companion.io.sd_notify import SdNotifier
 
 log = logging.getLogger("companion.app")
 S = FlightState
@@ -48,10 +51,24 @@ S = FlightState
 STOP_BUDGET_S = 1.5
 
 
+class _ServiceStatus:
+    """Observer: every state change to the service manager (READY=1, STATUS=...)."""
+
+    def __init__(self, notifier: SdNotifier):
+        self.notifier = notifier
+
+    def on_state(self, old: str, new: str, reason: str, _t_s: float) -> None:
+        self.notifier.send(*service.on_transition(old, new, reason))
+
+
 class App(FlightApp):
-    def __init__(self, profile, *, handle_signals: bool = True, **kw):
+    def __init__(self, profile, *, handle_signals: bool = True, notifier: SdNotifier | None = None, **kw):
         super().__init__(profile, **kw)
         self.handle_signals = handle_signals
+        self.notifier = notifier if notifier is not None else SdNotifier()  # $NOTIFY_SOCKET, or off
+        if self.notifier.enabled:
+            self.add_observer(_ServiceStatus(self.notifier))
+        self.last_tick_t_s = -math.inf  # the control loop's last tick (the systemd watchdog's health)
         self._stop_reason: str | None = None
         self._stop_event: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -71,6 +88,10 @@ class App(FlightApp):
         loop, ev = self._loop, self._stop_event
         if loop is not None and ev is not None and not loop.is_closed():
             loop.call_soon_threadsafe(ev.set)
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop_reason is not None
 
     async def run(self) -> int:
         self._loop = asyncio.get_running_loop()
@@ -118,7 +139,7 @@ class App(FlightApp):
 
     # ------------------------------------------------------------------ threads and the loop
     def _start_threads(self) -> None:
-        wd = CommandWatchdog(self, self._threads_stop)
+        wd = CommandWatchdog(self, self._threads_stop, self.notifier if self.notifier.enabled else None)
         self._threads = [wd.thread]
         wd.start()
         if self.camera is not None:
@@ -145,7 +166,7 @@ class App(FlightApp):
                     tick_wait.cancel()
                     break
                 ticker.event.clear()
-                now = self.clock.now()
+                now = self.last_tick_t_s = self.clock.now()
                 if now - last > 1.5 * dt:
                     c.overruns += 1
                     c.max_late_ms = max(c.max_late_ms, (now - last - dt) * 1e3)
@@ -194,6 +215,7 @@ class App(FlightApp):
         if self.stop_requested_t_s is None:
             self.stop_requested_t_s = time.monotonic()
         log.info("stopping: %s", reason)
+        self.notifier.send(*service.on_stop(reason))
         handback = self._tasks.get("hold-handback")
         if handback is not None and not handback.done():  # its answer, while the budget allows
             try:

@@ -7,13 +7,18 @@ watchdog disables sending, tells the flight core (:class:`~companion.app.core.Wa
 BEFORE the blocking stop, so that our own HOLD is never mistaken for a pilot) and, in OFFBOARD,
 asks PX4 for HOLD itself.  :func:`stale_reason` is the decision (pure); :class:`CommandWatchdog`
 runs it in its own thread for the real-time supervisor.
+
+The same thread sends systemd's ``WATCHDOG=1`` keep-alives (:mod:`companion.app.service` decides
+when: only while the control loop ticks), so that a hung loop also stops them.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 
+from companion.app import service
 from companion.app.core import WatchdogTrip
 
 log = logging.getLogger("companion.app")
@@ -32,10 +37,12 @@ def stale_reason(now: float, commanding: bool, last_sent_t_s: float, max_age_s: 
 class CommandWatchdog:
     """A thread polling the link's last-sent time every ``min(5 ms, max_age / 10)``."""
 
-    def __init__(self, app, stop: threading.Event):
-        self.app, self.stop = app, stop
+    def __init__(self, app, stop: threading.Event, notifier=None):
+        self.app, self.stop, self.notifier = app, stop, notifier
         self.max_age_s = app.profile.safety.command_max_age_s
         self.period_s = min(0.005, self.max_age_s / 10)
+        self.keepalive_interval_s = getattr(notifier, "watchdog_s", None)
+        self._last_keepalive = -math.inf
         self.thread = threading.Thread(target=self._run, name="companion-watchdog", daemon=True)
 
     def start(self) -> None:
@@ -48,7 +55,12 @@ class CommandWatchdog:
         app = self.app
         while not self.stop.wait(self.period_s):
             link = app.link
-            reason = stale_reason(app.clock.now(), link.commanding, link.last_sent_t_s, self.max_age_s)
+            now = app.clock.now()
+            if service.keepalive_due(now, self._last_keepalive, self.keepalive_interval_s, app.last_tick_t_s,
+                                     app.stopping):
+                self.notifier.send("WATCHDOG=1")
+                self._last_keepalive = now
+            reason = stale_reason(now, link.commanding, link.last_sent_t_s, self.max_age_s)
             if reason is None:
                 continue
             link.disable_commanding()
