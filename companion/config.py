@@ -316,8 +316,9 @@ class RecordConfig(_Section):
     frame_every: Annotated[int, Field(ge=1)] = 1  # keep every n-th processed frame
     jpeg_quality: Annotated[int, Field(ge=10, le=100)] = 90
     rotate_mb: Annotated[float, Field(gt=0.0)] = 256.0
-    image_format: Literal["jpg", "bmp", "png"] = "jpg"  # bmp / png: lossless, a replay sees the exact pixels
-    fsync_interval_s: Annotated[float, Field(gt=0.0, le=10.0)] = 0.5  # a power cut loses at most this
+    image_format: Literal["jpg", "raw", "png"] = "jpg"  # raw (bgr8) / png: lossless, a replay sees the exact pixels
+    # Chunk closed, written and fsync'ed this often: a kill or a power cut loses at most this.
+    fsync_interval_s: Annotated[float, Field(gt=0.0, le=10.0)] = 0.5
     max_pending_frames: Annotated[int, Field(ge=1, le=10000)] = 30  # more queued images: drop (counted)
 
 

@@ -195,8 +195,8 @@ def test_recording_manifest_never_holds_the_token(tmp_path):
 
     prof = load_profile("indoor").with_overrides({"prompt.host": "0.0.0.0", "prompt.token": "hunter2"})
     Recorder(tmp_path / "r", prof).start().close()
-    text = (tmp_path / "r" / "manifest.json").read_text()
-    assert "hunter2" not in text and "<redacted>" in text
+    data = b"".join(p.read_bytes() for p in (tmp_path / "r").glob("*.mcap"))  # the whole flight log
+    assert b"hunter2" not in data and b"<redacted>" in data
 
 
 def test_token_required_off_loopback():

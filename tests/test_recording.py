@@ -2,8 +2,9 @@
 
 A short flight (tests/flight_driver.py: real oracle perception, real Tracker, real Recorder, in real
 time) is killed with SIGTERM mid-flight; its recording must replay completely up to the kill and
-reproduce the live tracker's boxes.  Plus: rotation, subsampling, drops instead of blocking, a torn
-last line, and bad recordings.
+reproduce the live tracker's boxes.  Plus: rotation, subsampling, drops instead of blocking, a
+segment cut mid-chunk, and bad recordings.  (The MCAP format itself, read back with the mcap
+library's readers: tests/test_flightlog.py.)
 """
 
 from __future__ import annotations
@@ -128,7 +129,7 @@ def _frame(seq: int) -> Frame:
     return Frame(t_s=float(seq), seq=seq, image_bgr=img)
 
 
-def test_rotation_subsampling_and_torn_line(tmp_path):
+def test_rotation_subsampling_and_a_cut_segment(tmp_path):
     from companion.messages import Detections
 
     rec = Recorder(tmp_path / "r", _prof(rotate_mb=0.01, frame_every=3)).start()
@@ -137,17 +138,27 @@ def test_rotation_subsampling_and_torn_line(tmp_path):
         rec.on_frame(f)
         rec.on_detections(f, Detections.empty(f.t_s, s, (64, 48)))
     rec.close()
-    segs = sorted((tmp_path / "r").glob("events-*.jsonl"))
+    segs = sorted((tmp_path / "r").glob("flight-*.mcap"))
     assert len(segs) >= 2  # rotated past 10 kB
-    assert len(list((tmp_path / "r" / "frames").glob("*.jpg"))) == 20  # every 3rd processed frame
-    with open(segs[-1], "a") as fh:
-        fh.write('{"k":"det","t":61.0,"seq":61,"bo')  # what a kill mid-write leaves
     loaded = load_recording(tmp_path / "r")
-    assert loaded.torn_lines == 1
+    assert loaded.torn_lines == 0 and loaded.manifest["closed"] is True
     dets = [e for e in loaded.events if e["k"] == "det"]
-    assert [e["seq"] for e in dets] == list(range(1, 61))
-    assert [e["seq"] for e in dets if e["file"]] == list(range(1, 61, 3))
-    assert loaded.manifest["counts"]["det"] == 60 and loaded.manifest["segments"] == len(segs)
+    assert [e["frame_seq"] for e in dets] == list(range(1, 61))
+    assert [e["frame_seq"] for e in dets if e["image"]] == list(range(1, 61, 3))  # every 3rd processed frame
+    assert loaded.manifest["counts"]["det"] == 60 and loaded.manifest["counts"]["image"] == 20
+    assert loaded.manifest["segments"] == len(segs)
+    # What a kill mid-write leaves: the last segment cut inside a chunk, no summary, no closing
+    # metadata.  Everything before the cut chunk is still read, in order.
+    from mcap.reader import make_reader
+
+    with open(segs[-1], "rb") as fh:
+        last = make_reader(fh).get_summary().chunk_indexes[-1]
+    data = segs[-1].read_bytes()
+    segs[-1].write_bytes(data[: last.chunk_start_offset + last.chunk_length // 2])
+    cut = load_recording(tmp_path / "r")
+    assert cut.torn_lines == 1 and cut.manifest["closed"] is False
+    seqs = [e["frame_seq"] for e in cut.events if e["k"] == "det"]
+    assert seqs == list(range(1, len(seqs) + 1)) and len(seqs) >= 60 - 10
 
 
 def test_full_queue_drops_and_counts_never_blocks(tmp_path):
@@ -162,21 +173,27 @@ def test_full_queue_drops_and_counts_never_blocks(tmp_path):
 
 
 def test_bad_recordings(tmp_path):
-    with pytest.raises(ReplayError, match="manifest"):
+    with pytest.raises(ReplayError, match="no flight-"):
         load_recording(tmp_path)
-    (tmp_path / "manifest.json").write_text("{broken")
-    with pytest.raises(ReplayError, match="unreadable"):
+    (tmp_path / "flight-00000.mcap").write_bytes(b"{broken")
+    with pytest.raises(ReplayError, match="not an MCAP file"):
         load_recording(tmp_path)
-    (tmp_path / "manifest.json").write_text('{"format": "something-else"}')
+    from mcap.writer import Writer
+
+    other = tmp_path / "other.mcap"  # a valid MCAP file from someone else
+    with open(other, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        w.finish()
     with pytest.raises(ReplayError, match="format"):
-        run_replay(tmp_path)
+        run_replay(other)
     rec = Recorder(tmp_path / "x", _prof()).start()
     rec.close()
     with pytest.raises(RecorderError, match="already holds"):
         Recorder(tmp_path / "x", _prof()).start()
     r = subprocess.run([sys.executable, "-m", "companion", "replay", str(tmp_path / "nope")],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "manifest" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "no such recording" in r.stderr and "Traceback" not in r.stderr
 
 
 @pytest.mark.slow
@@ -190,7 +207,7 @@ def test_real_app_in_the_simulator_recorded_killed_and_replayed(tmp_path, sig):
 
     # Lossless frames: the tracker's pixel template layer (on in the shipped profiles) must see the
     # same pixels again for the replayed boxes to be the live ones (JPEG moves them by ~0.2 px).
-    prof = write_profile(tmp_path / "p.toml", free_port(), record={"image_format": "bmp", "fsync_interval_s": 0.2})
+    prof = write_profile(tmp_path / "p.toml", free_port(), record={"image_format": "raw", "fsync_interval_s": 0.2})
     rec_dir = tmp_path / "rec"
     with Flight(tmp_path, prof, record_dir=rec_dir) as f:
         st = f.wait(lambda: (s := f.status()) and s["flight_state"] == "WAITING_FOR_TARGET"
@@ -213,11 +230,11 @@ def test_real_app_in_the_simulator_recorded_killed_and_replayed(tmp_path, sig):
     assert "OFFBOARD_TRACKING" in states
     if sig == signal.SIGTERM:
         assert states[-1] == "DONE"  # recorded to the very end of the shutdown
-    last_t = max(e["t"] for e in rec.events if isinstance(e.get("t"), float))
+    last_t = max(e["t_s"] for e in rec.events if isinstance(e.get("t_s"), float))
     assert last_t > kill_t - 0.5  # a crash loses at most the last fraction of a second
     res = replay_recording(rec)
     assert res["mode"] == "calls" and res["skipped_calls"] == 0 and res["missing_images"] == 0
-    assert res["selections"] == 1 and res["replayed"] >= 20
+    assert res["selections"] == 1 and res["replayed"] >= 20, {k: v for k, v in res.items() if k != "rows"}
     # Every tracker call of the live run was re-issued; every box reproduced.
     live_updates = [e for e in rec.events if e["k"] == "trk" and e["op"] in ("update", "select_point")]
     assert res["replayed"] == len(live_updates)
@@ -231,11 +248,11 @@ def test_real_app_in_the_simulator_recorded_killed_and_replayed(tmp_path, sig):
 
 @pytest.mark.slow
 def test_lossless_recording_of_the_embedded_detector_replays_exactly(tmp_path):
-    """bmp frames: the weight-free detector sees the same pixels again, so the replayed boxes are the
+    """raw frames: the weight-free detector sees the same pixels again, so the replayed boxes are the
     live ones exactly (JPEG frames change MSER's proposals: about 0.75 mean IoU measured here)."""
     rec_dir = tmp_path / "rec"
     r = subprocess.run([sys.executable, str(DRIVER), str(rec_dir), "--frames", "20", "--backend", "embedded",
-                        "--image-format", "bmp"], capture_output=True, text=True, timeout=240)
+                        "--image-format", "raw"], capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-2000:]
     res = replay_recording(load_recording(rec_dir))
     assert res["replayed"] == 20 and res["perception"] == "embedded"

@@ -3,7 +3,8 @@
 Writes what `companion eval` writes (metrics.json, summary.md, success.png, precision.png and, with
 --render, render/NAME.mp4) in OUT/vs_live/ (the live tracker's boxes as the annotation) and, when the
 recording has the simulator's truth, OUT/vs_truth/ (replay and live against it); plus
-OUT/replay.json (agreement with the live run, counts) and OUT/boxes.csv (every frame's boxes).
+OUT/replay.json (agreement with the live run, counts) and OUT/boxes.csv (every frame's boxes);
+with --render the replayed frames as files in OUT/frames/.
 OUT defaults to DIR/replay.  Exit 0 when something was replayed, 2 on a bad recording or profile.
 """
 
@@ -16,7 +17,7 @@ import sys
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("replay", help="re-run perception and tracking on a flight recording (--record DIR)")
-    p.add_argument("dir", metavar="DIR", help="a recording directory (with manifest.json)")
+    p.add_argument("dir", metavar="DIR", help="a recording: the --record directory (flight-*.mcap) or one .mcap file")
     p.add_argument("--profile", default=None, help="replay with this profile (default: the recording's own)")
     p.add_argument("--out", default=None, help="output folder (default DIR/replay)")
     p.add_argument("--render", action="store_true", help="also write the annotated videos (render/NAME.mp4, as companion eval)")

@@ -1,15 +1,15 @@
-"""Replay a flight recording (recorder.py): re-run perception and tracking, score it like `companion eval`.
+"""Replay a flight recording (MCAP, companion/io/flightlog.py): re-run perception and tracking, score it like `companion eval`.
 
 A fresh perception + tracker is built from a profile (the recording's own by default, or another
 one: another detector, other tracker weights), and every recorded frame's detections re-computed.
 
 When the app's tracker was wrapped in tap.py's RecordingTracker, the recording holds every tracker
-call in order ("calls" mode): the replay re-issues each (predict with the same time and gyro,
+call in order on /companion/tracker_call ("calls" mode): the replay re-issues each (predict with the same time and gyro,
 update / select on the re-computed detections of the same frame, release) and compares each result
 with the live one.  Otherwise ("events" mode) it rebuilds the calls from the observer events:
 
-* ``imu``  -> ``tracker.predict(t, gyro)``;
-* ``det`` with an image -> ``perception.process(frame, mask)`` then ``tracker.update`` (or, on the
+* an attitude sample -> ``tracker.predict(t, gyro)``;
+* a processed frame with an image -> ``perception.process(frame, mask)`` then ``tracker.update`` (or, on the
   frame where the live tracker started on a target, ``tracker.select_point`` at the operator's
   prompt point, or at the centre of the live tracker's first box when no prompt was recorded);
 * a release (recorded prompt, or the live tracker going back to idle) -> ``tracker.release()``.
@@ -23,7 +23,8 @@ replayed alike ("events").  Metrics are
 ``companion.eval``'s own (sequence_metrics, summarise, write_summary, the plots, render_sequence):
 OUT/vs_live/ takes the live tracker's boxes as the annotation, OUT/vs_truth/ (when the recording has
 the simulator's truth boxes) scores replay and live against the truth.  A recording cut by
-SIGTERM / a crash (torn last line, no closing manifest) replays up to its last complete event.
+SIGTERM / a crash (a torn last chunk, no closing metadata) replays up to its last complete chunk.
+Images are decoded while replaying, one at a time (a flight's images do not fit in memory).
 """
 
 from __future__ import annotations
@@ -49,9 +50,9 @@ class ReplayError(Exception):
 @dataclass
 class Recording:
     dir: Path
-    manifest: dict
-    events: list[dict]
-    torn_lines: int = 0
+    manifest: dict  # the recording's metadata (format, profile, argv ...) + closed / counts / dropped / segments
+    events: list[dict]  # every message but the images, in the order written (``k`` = kind)
+    torn_lines: int = 0  # segments whose tail was cut by a kill
     segments: list[Path] = field(default_factory=list)
 
     def profile(self):
@@ -59,29 +60,30 @@ class Recording:
 
         return Profile.model_validate(self.manifest["profile"])
 
+    def stream(self):
+        """The events again, in the same order, the processed frames' images attached (``image_msg``)."""
+        from companion.io.flightlog import iter_events
 
-def load_recording(directory: str | Path) -> Recording:
-    d = Path(directory)
-    mpath = d / "manifest.json"
-    if not mpath.is_file():
-        raise ReplayError(f"{d}: no manifest.json (not a recording directory)")
+        for i, ev in enumerate(iter_events(self.segments, images=True)):
+            if i >= len(self.events):
+                return  # a recording still being written: only what was loaded
+            yield ev
+
+
+def load_recording(path: str | Path) -> Recording:
+    """A recording directory (flight-*.mcap segments) or one .mcap file."""
+    from companion.io.flightlog import FlightLogError, read_flightlog
+
     try:
-        manifest = json.loads(mpath.read_text(encoding="utf-8"))
-    except ValueError as e:
-        raise ReplayError(f"{mpath}: unreadable manifest: {e}") from None
-    if not str(manifest.get("format", "")).startswith("companion-recording/"):
-        raise ReplayError(f"{mpath}: unknown format {manifest.get('format')!r}")
-    segs = sorted(d.glob("events-*.jsonl"))
-    events, torn = [], 0
-    for seg in segs:
-        for line in seg.read_text(encoding="utf-8", errors="replace").splitlines():
-            if not line.strip():
-                continue
-            try:
-                events.append(json.loads(line))
-            except ValueError:
-                torn += 1  # the last line written when the process was killed
-    return Recording(d, manifest, events, torn, segs)
+        log = read_flightlog(path)
+    except FlightLogError as e:
+        raise ReplayError(str(e)) from None
+    manifest = dict(log.meta)
+    close = log.close or {}
+    manifest.update(closed=log.close is not None, counts=close.get("counts", {}), dropped=close.get("dropped", {}),
+                    error=close.get("error"), segments=len(log.files))
+    d = Path(path)
+    return Recording(d if d.is_dir() else d.parent, manifest, log.events, log.torn_files, log.files)
 
 
 def _box(b) -> list[float]:
@@ -106,21 +108,21 @@ def _selections(events: list[dict]) -> tuple[dict[int, tuple[float, float]], set
     for i, ev in enumerate(events):
         k = ev.get("k")
         if k == "det":
-            det_index_of_seq.setdefault(int(ev["seq"]), i)
+            det_index_of_seq.setdefault(int(ev["frame_seq"]), i)
         elif k == "prompt":
             if ev.get("kind") == "point":
-                pending = (float(ev["x"]), float(ev["y"]))
+                pending = (float(ev["x_px"]), float(ev["y_px"]))
             elif ev.get("kind") == "box":
-                b = ev["box"]
+                b = ev["box_xywh_px"]
                 pending = (b[0] + b[2] / 2, b[1] + b[3] / 2)
             elif ev.get("kind") == "release":
                 release_at.add(i)
         elif k == "est":
             st = ev.get("state", "idle")
             if live == "idle" and st != "idle":
-                j = det_index_of_seq.get(int(ev.get("seq", -1)))
+                j = det_index_of_seq.get(int(ev.get("frame_seq", -1)))
                 if j is not None:
-                    b = _box(ev.get("box"))
+                    b = _box(ev.get("box_xywh_px"))
                     select_at[j] = pending if pending is not None else (b[0] + b[2] / 2, b[1] + b[3] / 2)
                 pending = None
             elif live != "idle" and st == "idle":
@@ -141,31 +143,43 @@ def _setup(rec: Recording, profile, perception, tracker):
 
 
 class _Frames:
-    """Recorded images -> Frames -> (re-computed) detections, cached by frame seq."""
+    """Recorded images -> Frames -> (re-computed) detections, cached by frame seq.  With
+    ``frames_dir`` each replayed image is also written there as a file (for --render)."""
 
-    def __init__(self, rec: Recording, perception, use_recorded_masks: bool):
-        self.rec, self.perception, self.use_masks = rec, perception, use_recorded_masks
+    def __init__(self, perception, use_recorded_masks: bool, frames_dir: Path | None = None):
+        self.perception, self.use_masks, self.frames_dir = perception, use_recorded_masks, frames_dir
         self.dets: dict[int, Any] = {}
         self.images: dict[int, np.ndarray] = {}
         self.truth: dict[int, list[float]] = {}
-        self.files: dict[int, str] = {}
+        self.files: dict[int, str | None] = {}
         self.missing = 0
         self.perception_s = 0.0
 
-    def process(self, ev: dict, tracker) -> bool:
-        import cv2
+    def _save(self, seq: int, msg: dict) -> str | None:
+        from companion.io.flightlog import image_bytes
 
-        if ev.get("file") is None:
+        if self.frames_dir is None:
+            return None
+        data, ext = image_bytes(msg)
+        path = self.frames_dir / f"{seq:08d}{ext}"
+        path.write_bytes(data)
+        return str(path)
+
+    def process(self, ev: dict, tracker) -> bool:
+        from companion.io.flightlog import decode_image
+
+        msg = ev.get("image_msg")
+        if msg is None:
             return False  # subsampled or dropped image: nothing to re-run
-        img = cv2.imread(str(self.rec.dir / ev["file"]), cv2.IMREAD_COLOR)
+        img = decode_image(msg)
         if img is None:
             self.missing += 1
             return False
-        seq, truth = int(ev["seq"]), ev.get("truth")
-        frame = Frame(t_s=float(ev.get("ft", ev["t"])), seq=seq, image_bgr=img,
+        seq, truth = int(ev["frame_seq"]), ev.get("truth_box_xywh_px")
+        frame = Frame(t_s=float(ev.get("frame_t_s", ev["t_s"])), seq=seq, image_bgr=img,
                       truth_box_xywh_px=None if truth is None else tuple(_box(truth)))
         if self.use_masks:
-            m = ev.get("mask")
+            m = ev.get("mask_box_xywh_px")
             mask = None if m is None else np.asarray(_box(m), float)
         else:
             mask = tracker.mask_box()
@@ -175,21 +189,21 @@ class _Frames:
         for old in [k for k in self.dets if k < seq - 30]:  # keep memory bounded
             self.dets.pop(old, None)
             self.images.pop(old, None)
-        self.images[seq], self.truth[seq], self.files[seq] = img, _box(truth), ev["file"]
+        self.images[seq], self.truth[seq], self.files[seq] = img, _box(truth), self._save(seq, msg)
         return True
 
 
 def _summary(rec: Recording, events: list[dict], rows: list[dict], frames: _Frames, profile, perception, **extra) -> dict:
     return {"rows": rows, "replayed": len(rows), "missing_images": frames.missing, "perception_s": frames.perception_s,
             "det_events": sum(1 for e in events if e.get("k") == "det"),
-            "image_events": sum(1 for e in events if e.get("k") == "det" and e.get("file")),
-            "last_event_t": max((float(e["t"]) for e in events if isinstance(e.get("t"), (int, float))), default=None),
+            "image_events": sum(1 for e in events if e.get("k") == "det" and e.get("image")),
+            "last_event_t": max((float(e["t_s"]) for e in events if isinstance(e.get("t_s"), (int, float))), default=None),
             "torn_lines": rec.torn_lines, "closed": bool(rec.manifest.get("closed")), "profile": profile.name,
             "perception": getattr(perception, "name", type(perception).__name__), **extra}
 
 
 def replay_recording(rec: Recording, profile=None, *, perception=None, tracker=None,
-                     use_recorded_masks: bool | None = None) -> dict[str, Any]:
+                     use_recorded_masks: bool | None = None, frames_dir: Path | None = None) -> dict[str, Any]:
     """Re-run perception + tracking; returns {"rows": [...], "replayed": n, "mode": ...} (no metrics).
 
     "calls" mode (the recording has tap.py's ``trk`` events): the live tracker's calls are re-issued
@@ -198,7 +212,9 @@ def replay_recording(rec: Recording, profile=None, *, perception=None, tracker=N
     if use_recorded_masks is None:
         use_recorded_masks = profile is None
     profile, perception, tracker = _setup(rec, profile, perception, tracker)
-    frames = _Frames(rec, perception, use_recorded_masks)
+    if frames_dir is not None:
+        Path(frames_dir).mkdir(parents=True, exist_ok=True)
+    frames = _Frames(perception, use_recorded_masks, None if frames_dir is None else Path(frames_dir))
     if any(e.get("k") == "trk" for e in rec.events):
         return _replay_calls(rec, profile, perception, tracker, frames)
     return _replay_events(rec, profile, perception, tracker, frames)
@@ -207,7 +223,7 @@ def replay_recording(rec: Recording, profile=None, *, perception=None, tracker=N
 def _replay_calls(rec, profile, perception, tracker, frames: _Frames) -> dict[str, Any]:
     rows: list[dict] = []
     pred_err, preds, skipped = 0.0, 0, 0
-    for ev in rec.events:
+    for ev in rec.stream():
         k = ev.get("k")
         if k == "det":
             frames.process(ev, tracker)
@@ -215,37 +231,38 @@ def _replay_calls(rec, profile, perception, tracker, frames: _Frames) -> dict[st
         if k != "trk":
             continue
         op = ev.get("op")
-        out = ev.get("out") or {}
+        out = ev.get("result") or {}
+        live_state = out.get("state", "idle")
         if op == "predict":
-            g = ev.get("gyro")
+            g = ev.get("gyro_frd_radps")
             gyro = None if g is None else np.asarray([math.nan if v is None else v for v in g], float)
-            est = tracker.predict(float(ev["t"]), gyro)
-            lb, rb = _est_box(out.get("state", "idle"), out.get("box")), _est_box(est.state.value, est.box_xywh_px.tolist())
+            est = tracker.predict(float(ev["t_s"]), gyro)
+            lb, rb = _est_box(live_state, out.get("box_xywh_px")), _est_box(est.state.value, est.box_xywh_px.tolist())
             if all(math.isfinite(v) for v in lb + rb):
                 pred_err = max(pred_err, max(abs(a - b) for a, b in zip(lb, rb)))
             preds += 1
         elif op == "release":
             tracker.release()
         elif op in ("update", "select_point", "select_box"):
-            seq = ev.get("seq")
+            seq = ev.get("frame_seq")
             dets = frames.dets.get(seq) if seq is not None else None
             if dets is None and op != "select_box":
                 skipped += 1  # its frame's image was not recorded
                 continue
-            img = frames.images.get(seq) if ev.get("img") else None
+            img = frames.images.get(seq) if ev.get("image") else None
             kw = {} if img is None else {"image_bgr": img}
             if op == "update":
                 est = tracker.update(dets, **kw)
             elif op == "select_point":
-                est = tracker.select_point(dets, float(ev["x"]), float(ev["y"]), **kw)
+                est = tracker.select_point(dets, float(ev["x_px"]), float(ev["y_px"]), **kw)
             else:
-                est = tracker.select_box(np.asarray(_box(ev["box"]), float), dets, **kw)
-            if seq is None or seq not in frames.files:
+                est = tracker.select_box(np.asarray(_box(ev["box_xywh_px"]), float), dets, **kw)
+            if seq is None or seq not in frames.truth:
                 continue
             st = est.state.value
-            rows.append({"seq": int(seq), "t": float(ev.get("t") or dets.t_s), "op": op, "truth": frames.truth[seq],
-                         "image": frames.files[seq], "live_state": out.get("state", "idle"),
-                         "live_box": _est_box(out.get("state", "idle"), out.get("box")),
+            rows.append({"seq": int(seq), "t": float(ev.get("t_s") or dets.t_s), "op": op, "truth": frames.truth[seq],
+                         "image": frames.files.get(seq), "live_state": live_state,
+                         "live_box": _est_box(live_state, out.get("box_xywh_px")),
                          "replay_state": st, "replay_box": _est_box(st, est.box_xywh_px.tolist())})
     return _summary(rec, rec.events, rows, frames, profile, perception, mode="calls", predicts=preds,
                     predict_max_abs_px=pred_err, skipped_calls=skipped,
@@ -264,30 +281,30 @@ def _replay_events(rec, profile, perception, tracker, frames: _Frames) -> dict[s
     def close_row() -> None:
         if open_row is None:
             return
-        le = live_last or {"state": "idle", "box": None}
+        le = live_last or {"state": "idle", "box_xywh_px": None}
         open_row["live_state"] = le["state"]
-        open_row["live_box"] = _est_box(le["state"], le.get("box"))
+        open_row["live_box"] = _est_box(le["state"], le.get("box_xywh_px"))
         st = replay_est.state.value if replay_est is not None else "idle"
         open_row["replay_state"] = st
         open_row["replay_box"] = _est_box(st, None if replay_est is None else replay_est.box_xywh_px.tolist())
         rows.append(open_row)
 
-    for i, ev in enumerate(events):
+    for i, ev in enumerate(rec.stream()):
         k = ev.get("k")
         if i in release_at:
             tracker.release()
             replay_est = None
         if k == "imu":
-            g = ev.get("gyro")
+            g = ev.get("gyro_frd_radps")
             gyro = None if g is None or any(v is None for v in g) else np.asarray(g, float)
-            replay_est = tracker.predict(float(ev["t"]), gyro)
+            replay_est = tracker.predict(float(ev["t_s"]), gyro)
         elif k == "est":
             live_last = ev
         elif k == "det":
             if not frames.process(ev, tracker):
                 continue
             close_row()
-            seq = int(ev["seq"])
+            seq = int(ev["frame_seq"])
             dets, img = frames.dets[seq], frames.images[seq]
             if i in select_at:
                 x, y = select_at[i]
@@ -372,7 +389,7 @@ def write_eval_outputs(out_dir: Path, name: str, rec: Recording, rows: list[dict
         ts = np.array([r["t"] for r in rows], float)
         dt = float(np.median(np.diff(ts))) if len(ts) > 1 else 0.0
         fps = 1.0 / dt if dt > 1e-3 else 15.0
-        seq = Sequence(name, [rec.dir / r["image"] for r in rows], np.asarray(ref, float), fps)
+        seq = Sequence(name, [Path(r["image"]) for r in rows], np.asarray(ref, float), fps)
         (out_dir / "render").mkdir(exist_ok=True)
         render_sequence(seq, per, out_dir / "render" / f"{name}.mp4", fps=fps)
     return summary
@@ -381,12 +398,13 @@ def write_eval_outputs(out_dir: Path, name: str, rec: Recording, rows: list[dict
 def run_replay(directory: str | Path, profile=None, out: str | Path | None = None, render: bool = False) -> dict[str, Any]:
     """Load, replay, score; write OUT/replay.json + OUT/boxes.csv, and `companion eval`'s files in
     OUT/vs_live/ (the live tracker's boxes as the annotation) and, when the recording has the
-    simulator's truth, OUT/vs_truth/ (replay and live against the truth)."""
+    simulator's truth, OUT/vs_truth/ (replay and live against the truth); with ``render`` the
+    replayed frames in OUT/frames/ (as recorded; raw frames as PNG) and the videos."""
     rec = load_recording(directory)
-    result = replay_recording(rec, profile)
-    metrics = score(result)
     out_dir = Path(out) if out else rec.dir / "replay"
     out_dir.mkdir(parents=True, exist_ok=True)
+    result = replay_recording(rec, profile, frames_dir=out_dir / "frames" if render else None)
+    metrics = score(result)
     rows = result["rows"]
     with open(out_dir / "boxes.csv", "w", encoding="utf-8") as fh:
         fh.write("seq,t_s,live_state,live_x,live_y,live_w,live_h,replay_state,replay_x,replay_y,replay_w,replay_h,"

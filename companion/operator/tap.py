@@ -1,13 +1,14 @@
 """A recording wrapper around the tracker: every call, with its inputs and its result, in call order.
 
 ``RecordingTracker(tracker, recorder)`` is a :class:`~companion.protocols.TargetTracker` that
-delegates to ``tracker`` and, before returning, hands the recorder one ``trk`` event per call::
+delegates to ``tracker`` and, before returning, hands the recorder one event per call (the
+flight log's /companion/tracker_call channel)::
 
-    {"k":"trk","op":"predict","t","gyro":[p,q,r]|null, "out":{"state","box","seq"}}
-    {"k":"trk","op":"update","seq","t","img":bool, "out":{...}}
-    {"k":"trk","op":"select_point","seq","t","x","y","img":bool, "out":{...}}
-    {"k":"trk","op":"select_box","seq"|null,"box":[x,y,w,h],"img":bool, "out":{...}}
-    {"k":"trk","op":"mask","box":[x,y,w,h]|null}      {"k":"trk","op":"release"}
+    {"op":"predict","t_s","gyro_frd_radps":[p,q,r]|null, "result":{"state","box_xywh_px","frame_seq","t_s"}}
+    {"op":"update","frame_seq","t_s","image":bool, "result":{...}}
+    {"op":"select_point","frame_seq","t_s","x_px","y_px","image":bool, "result":{...}}
+    {"op":"select_box","frame_seq"|null,"box_xywh_px":[x,y,w,h],"image":bool, "result":{...}}
+    {"op":"mask","box_xywh_px":[x,y,w,h]|null}      {"op":"release"}
 
 The app calls its tracker from two threads (predict at IMU rate, update / select from the
 perception worker), and the tracker's update does its pixel work with its state lock released, so
@@ -25,13 +26,32 @@ from typing import Any
 
 import numpy as np
 
+from companion.io.flightlog import json_safe
 from companion.messages import Detections, TargetEstimate
 
 
 def _out(e: TargetEstimate) -> dict[str, Any]:
-    from companion.operator.recorder import _f
+    return {"state": e.state.value, "box_xywh_px": json_safe(e.box_xywh_px), "frame_seq": int(e.frame_seq), "t_s": e.t_s}
 
-    return {"state": e.state.value, "box": _f(e.box_xywh_px), "seq": int(e.frame_seq), "t": e.t_s}
+
+def call_event(op: str, est: TargetEstimate | None, **a) -> dict[str, Any]:
+    """The recorded event of one tracker call (pure: what _on_call hands the recorder)."""
+    if op == "predict":
+        g = a["gyro_frd_radps"]
+        g = None if g is None else [float(v) for v in np.asarray(g).reshape(-1)]
+        return {"op": "predict", "t_s": float(a["t_s"]), "gyro_frd_radps": g, "result": _out(est)}
+    if op in ("update", "select_point"):
+        d = a["detections"]
+        ev = {"op": op, "frame_seq": int(d.frame_seq), "t_s": d.t_s, "image": a["img"], "result": _out(est)}
+        if op == "select_point":
+            ev["x_px"], ev["y_px"] = float(a["x_px"]), float(a["y_px"])
+        return ev
+    if op == "select_box":
+        d = a["detections"]
+        return {"op": "select_box", "frame_seq": None if d is None else int(d.frame_seq),
+                "box_xywh_px": json_safe(np.asarray(a["box_xywh_px"], float).reshape(-1)), "image": a["img"],
+                "result": _out(est)}
+    return {"op": op}
 
 
 class RecordingTracker:
@@ -44,25 +64,7 @@ class RecordingTracker:
 
     def _on_call(self, op: str, est: TargetEstimate | None, **a) -> None:
         """Under the tracker's state lock, when the call takes effect."""
-        from companion.operator.recorder import _f
-
-        if op == "predict":
-            g = a["gyro_frd_radps"]
-            g = None if g is None else [float(v) for v in np.asarray(g).reshape(-1)]
-            self._rec({"k": "trk", "op": "predict", "t": float(a["t_s"]), "gyro": g, "out": _out(est)})
-        elif op == "update":
-            d = a["detections"]
-            self._rec({"k": "trk", "op": "update", "seq": int(d.frame_seq), "t": d.t_s, "img": a["img"], "out": _out(est)})
-        elif op == "select_point":
-            d = a["detections"]
-            self._rec({"k": "trk", "op": "select_point", "seq": int(d.frame_seq), "t": d.t_s, "x": float(a["x_px"]),
-                       "y": float(a["y_px"]), "img": a["img"], "out": _out(est)})
-        elif op == "select_box":
-            d = a["detections"]
-            self._rec({"k": "trk", "op": "select_box", "seq": None if d is None else int(d.frame_seq),
-                       "box": _f(np.asarray(a["box_xywh_px"], float).reshape(-1)), "img": a["img"], "out": _out(est)})
-        elif op == "release":
-            self._rec({"k": "trk", "op": "release"})
+        self._rec(call_event(op, est, **a))
 
     def __getattr__(self, name: str):  # cfg, state, ... of the wrapped tracker
         return getattr(self.inner, name)
@@ -100,9 +102,7 @@ class RecordingTracker:
 
     def mask_box(self) -> np.ndarray | None:
         m = self.inner.mask_box()
-        from companion.operator.recorder import _f
-
-        self._rec({"k": "trk", "op": "mask", "box": None if m is None else _f(np.asarray(m, float))})
+        self._rec({"op": "mask", "box_xywh_px": None if m is None else json_safe(np.asarray(m, float))})
         return m
 
     def release(self) -> None:
