@@ -205,6 +205,15 @@ class AltitudeGuardConfig(_Section):
         return self
 
 
+class TimingConfig(_Section):
+    """Rate- and latency-aware bounds (companion/control/timing.py): gains, forward push and
+    closing speed scale by delay_tolerated_s / (latency + 1 / (2 rate)), measured online."""
+
+    delay_tolerated_s: Pos = 0.1  # the loop delay the gains are good for (60 Hz + one frame: 25 ms)
+    scale_min: Annotated[float, Field(gt=0.0, le=1.0)] = 0.25  # never slower / softer than this
+    window_s: Pos = 1.0  # smoothing of the measured rate and latency
+
+
 STANDOFF_FIELDS_PAPER_READS = ("target_height_frac",)
 
 
@@ -244,6 +253,7 @@ class ControllerConfig(_Section):
     vertical_accel_max_mps2: Pos | None = None  # bound on the vertical correction alone; None = lateral_accel_max_mps2
     standoff: StandoffConfig = StandoffConfig()
     altitude: AltitudeGuardConfig = AltitudeGuardConfig()
+    timing: TimingConfig = TimingConfig()
 
     @model_validator(mode="after")
     def _thrust_range(self) -> "ControllerConfig":

@@ -157,10 +157,13 @@ class StandoffRegulator:
         self._t_aspect = t_s
         return ok
 
-    def step(self, t_s: float, h_px: float, key, w_px: float | None = None) -> tuple[float, dict]:
+    def step(self, t_s: float, h_px: float, key, w_px: float | None = None, bound_scale: float = 1.0) -> tuple[float, dict]:
         """``h_px``: the newest measured box height; ``key`` changes when it is a new measurement
-        (the frame sequence number): otherwise the filter only predicts."""
+        (the frame sequence number): otherwise the filter only predicts.  ``bound_scale`` (0..1,
+        :mod:`companion.control.timing`) scales the push bound and the closing-speed bounds."""
         c = self.cfg
+        v_max = c.speed_max_mps * bound_scale
+        a_max = self.accel_max_mps2 * bound_scale
         gated = False
         if key != self._last_key or not self.filter.ready:
             self._last_key = key
@@ -193,26 +196,26 @@ class StandoffRegulator:
         rho = max(h / self.h_star_px, 1.0 / (1.0 + c.range_error_max))
         e = 1.0 / rho - 1.0
         lam = c.gain_size_mps2 / max(c.gain_rate_mps, 1e-6)
-        eta_lim = 1.0 / c.min_time_to_contact_s
+        eta_lim = bound_scale / c.min_time_to_contact_s
         eta_hi = eta_lim
         v_hat = math.nan
         if c.assumed_target_height_m > 0.0:
             d_hat = self.fy_px * c.assumed_target_height_m / h
             v_hat = eta * d_hat
-            eta_hi = min(eta_hi, c.speed_max_mps / d_hat)
+            eta_hi = min(eta_hi, v_max / d_hat)
         eta_ref = min(max(lam * (1.0 - rho), -eta_lim), eta_hi)
         # 1/rho turns the 1/TTC error into a speed error (d = d*/rho); floored at rho = 0.5, or far
         # away a small box's noisy growth rate would be amplified into pitch jitter
         a = c.gain_rate_mps * (eta_ref - eta) / max(rho, RHO_GAIN_MIN)
-        a = min(max(a, -self.accel_max_mps2), self.accel_max_mps2)
+        a = min(max(a, -a_max), a_max)
         if self._implausible:
             # not the whole target: never push on it, and brake the speed we commanded ourselves
             # (v_model, box-free) to zero in ~1 s — a zero push alone coasts on (little drag)
             a = min(a, -max(self.v_model, 0.0) / 1.0)
         a_speed = math.inf
         if c.speed_model_leak_per_s > 0.0:  # the box-free speed bound (module doc)
-            a_speed = c.speed_model_leak_per_s * c.speed_max_mps + (c.speed_max_mps - self.v_model) / 1.0
-            a = min(max(a, -c.speed_model_leak_per_s * c.speed_max_mps - (c.speed_max_mps + self.v_model)), a_speed)
+            a_speed = c.speed_model_leak_per_s * v_max + (v_max - self.v_model) / 1.0
+            a = min(max(a, -c.speed_model_leak_per_s * v_max - (v_max + self.v_model)), a_speed)
         if c.accel_filter_s > 0.0:
             if self._a is None or self._t is None:
                 # the push starts from zero and ramps in over accel_filter_s: no pitch jolt on the
@@ -224,5 +227,6 @@ class StandoffRegulator:
         info = {"standoff_rho": rho, "standoff_e": e, "eta_1ps": eta,
                 "ttc_s": (1.0 / eta) if eta > 1e-6 else math.inf, "closing_speed_mps": v_hat, "eta_ref_1ps": eta_ref,
                 "a_bar_mps2": a, "v_model_mps": self.v_model, "a_speed_max_mps2": a_speed,
-                "size_gated": gated, "aspect_implausible": self._implausible}
+                "size_gated": gated, "aspect_implausible": self._implausible, "push_bound_mps2": a_max,
+                "closing_speed_bound_mps": v_max, "ttc_min_s": c.min_time_to_contact_s / max(bound_scale, 1e-9)}
         return a, info

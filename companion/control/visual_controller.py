@@ -47,6 +47,7 @@ import numpy as np
 from companion.control import altitude, law
 from companion.control.law import _clip
 from companion.control.standoff import StandoffRegulator
+from companion.control.timing import PerceptionTiming
 from companion.frames import (
     GRAVITY_MPS2,
     PinholeCamera,
@@ -68,6 +69,8 @@ class VisualController:
         self.camera = camera
         self.mode: str = cfg.mode
         self.gains = law.Gains(cfg.kp_phi, cfg.kd_phi, cfg.kp_tau, cfg.kd_tau, cfg.kp_psi, cfg.kd_psi)
+        t = cfg.timing  # measured across engagements: a reset does not make the computer faster
+        self.timing = PerceptionTiming(t.delay_tolerated_s, t.scale_min, t.window_s)
         self.standoff = StandoffRegulator(cfg.standoff, camera.height_px, camera.fy_px, cfg.pitch_accel_mps2)
         self._yaw_ned_last = 0.0
         self.reset()
@@ -194,6 +197,13 @@ class VisualController:
         e_w, e_h = law.image_errors(s, p)
         # de/dt = ds/dt - dp/dt: the box by differencing (real dt, low-passed), s_y from the gyro
         seq = int(estimate.frame_seq)
+        if state == TrackState.TRACKING and seq >= 0 and math.isfinite(estimate.t_s):
+            self.timing.observe(t_s, seq, float(estimate.t_s) - float(estimate.since_update_s))
+        tb = self.timing.bounds()
+        sc = tb.scale
+        gains = self.gains if sc >= 1.0 else law.Gains(*(sc * g for g in (
+            self.gains.kp_phi, self.gains.kd_phi, self.gains.kp_tau, self.gains.kd_tau, self.gains.kp_psi,
+            self.gains.kd_psi)))
         new_meas = self._seq_prev is not None and seq != self._seq_prev
         if self._e_prev is None:
             dp_x, dp_y = 0.0, 0.0
@@ -213,7 +223,8 @@ class VisualController:
         de_w, de_h = -dp_x, ds_y - dp_y
 
         # ---- forward push a_bar
-        info: dict = {}
+        info: dict = {"timing_rate_hz": tb.rate_hz, "timing_latency_s": tb.latency_s, "timing_delay_s": tb.delay_s,
+                      "timing_scale": sc}
         if state == TrackState.COASTING:
             if self._state_last != TrackState.COASTING or self._coast_start is None:
                 self._coast_start = t_s - max(0.0, float(estimate.since_update_s))
@@ -228,7 +239,7 @@ class VisualController:
                 h_px = float(mb[3]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[3] > 0) else float(box[3])
                 key = estimate.frame_seq if estimate.frame_seq >= 0 else tuple(np.round(mb, 3))
                 w_px = float(mb[2]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[2] > 0) else None
-                a_bar, sinfo = self.standoff.step(t_s, h_px, key, w_px)
+                a_bar, sinfo = self.standoff.step(t_s, h_px, key, w_px, bound_scale=sc)
                 info.update(sinfo)
                 # a fixed camera pitches with the push: bound it so the box stays in the view
                 half_box = math.atan2(0.5 * float(box[3]), self.camera.fy_px)
@@ -238,12 +249,13 @@ class VisualController:
                 a_bar = min(a_bar, a_view)
                 info["a_view_max_mps2"] = a_view
             else:
-                a_bar = cfg.pitch_accel_mps2
+                a_bar = cfg.pitch_accel_mps2 * sc
+                info["push_bound_mps2"] = a_bar
         self._state_last = state
         self.a_theta = law.complementary_filter(self.a_theta, a_bar, cfg.beta)
 
         # ---- force, thrust, yaw, attitude
-        a = law.body_acceleration(self.a_theta, e_w, de_w, e_h, de_h, self.gains, cfg.lateral_accel_max_mps2)
+        a = law.body_acceleration(self.a_theta, e_w, de_w, e_h, de_h, gains, cfg.lateral_accel_max_mps2)
         implausible = bool(info.get("aspect_implausible", False))
         if implausible:
             # the box is a part of the target or another object (stand-off's aspect check): its
@@ -256,7 +268,7 @@ class VisualController:
             a[1] = law.slew(self._a_corr[0], float(a[1]), cfg.correction_jerk_max_mps3, dt)
             a[2] = law.slew(self._a_corr[1], float(a[2]), cfg.correction_jerk_max_mps3, dt)
         yaw_max = math.radians(cfg.yaw_rate_max_degps) / cfg.px4_yaw_p
-        psi_d = law.desired_yaw(psi, e_w, de_w, self.gains, dt_yaw, yaw_max)
+        psi_d = law.desired_yaw(psi, e_w, de_w, gains, dt_yaw, yaw_max)
         yaw_off = math.remainder(psi_d - psi, 2 * math.pi)
         if implausible:
             yaw_off, psi_d = 0.0, psi

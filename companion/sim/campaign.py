@@ -113,7 +113,15 @@ _COLUMNS = (("flights", "flights"), ("target_in_view_fraction_min", "in view min
 _RUN_COLUMNS = (("target_in_view_fraction", "in view"), ("tracked_fraction", "tracked"), ("mean_iou", "IoU"),
                 ("false_tracking_fraction", "false tracking"), ("reacquired_after_s", "reacquired after (s)"),
                 ("distance_m_final", "final distance (m)"), ("collided", "collided"),
-                ("offboard_time_fraction", "offboard"), ("perception_rate_hz", "perception Hz"))
+                ("offboard_time_fraction", "offboard"), ("perception_rate_hz", "perception Hz"),
+                ("controller_bounds.scale_median", "bound scale"))
+
+
+def _get(rep: dict, dotted: str):
+    v = rep
+    for k in dotted.split("."):
+        v = v.get(k) if isinstance(v, dict) else None
+    return v
 
 
 def summary_table(summary: dict) -> str:
@@ -144,7 +152,7 @@ def summary_markdown(summary: dict, runs: list[dict], header: dict) -> str:
             continue
         end = rep.get("end_state") or {}
         end_s = f"{end.get('app', '?')} / {end.get('px4_mode', '?')}" if isinstance(end, dict) else str(end)
-        lines.append(f"| {run['scenario']} | {run['seed']} | " + " | ".join(_cell(rep.get(k)) for k, _t in _RUN_COLUMNS)
+        lines.append(f"| {run['scenario']} | {run['seed']} | " + " | ".join(_cell(_get(rep, k)) for k, _t in _RUN_COLUMNS)
                      + f" | {end_s.replace('|', '/')} |")
     return "\n".join(lines) + "\n"
 

@@ -37,6 +37,9 @@ class FlightRecord:
     estimates: list = field(default_factory=list)  # (t_s, state, box (4,), frame_seq)
     commands: list = field(default_factory=list)  # (sent_t_s, thrust_01, roll, pitch, yaw)
     states: list = field(default_factory=list)  # (t_s, old, new, reason)
+    # the visual controller's rate / latency-aware bounds per command (control/timing.py):
+    # (t_s, measured rate Hz, measured latency s, scale, push bound m/s^2, closing-speed bound m/s)
+    bounds: list = field(default_factory=list)
     prompt_t_s: float | None = None
     engaged_t_s: float | None = None
     end_t_s: float | None = None
@@ -144,6 +147,23 @@ def reacquisitions(wframes: list[dict], rec: FlightRecord, est_by_seq: dict, t1:
     return out
 
 
+def controller_bounds(rec: FlightRecord, inwin) -> dict | None:
+    """What the controller measured of perception and the bounds it set from it, over the flight
+    (medians, and the tightest scale): None when the visual controller never flew."""
+    rows = [b for b in rec.bounds if inwin(b[0])]
+    if not rows:
+        return None
+
+    def med(i):
+        v = [float(r[i]) for r in rows if r[i] is not None and math.isfinite(r[i])]
+        return round(float(np.median(v)), 4) if v else None
+
+    sc = [float(r[3]) for r in rows]
+    return {"perception_rate_hz_median": med(1), "perception_latency_s_median": med(2), "scale_median": med(3),
+            "scale_min": round(min(sc), 4), "push_bound_mps2_median": med(4),
+            "closing_speed_bound_mps_median": med(5)}
+
+
 def build_report(*, scenario: str, profile: str, seed: int, px4_log, truth_log, rec: FlightRecord,
                  camera_wh: tuple[int, int], principal_px: tuple[float, float], perception: str,
                  wall_time_s: float, app_end_state: str, extra: dict | None = None) -> dict:
@@ -203,6 +223,7 @@ def build_report(*, scenario: str, profile: str, seed: int, px4_log, truth_log, 
         "false_tracking_fraction": round(false_tracking_fraction(rec, est_by_seq, inwin), 4),
         "reacquired_after_s": None if reacq_s is None else round(float(reacq_s), 3),
         "reacquisitions": [{"t_s": round(e["t_s"] - t0, 3), "after_s": e["after_s"]} for e in reacq],
+        "controller_bounds": controller_bounds(rec, inwin),
         "image_error_px_median": round(float(np.median(err)), 2) if err else None,
         "distance_m_initial": round(float(dist[0]), 3) if len(dist) else None,
         "distance_m_final": round(float(dist[-1]), 3) if len(dist) else None,

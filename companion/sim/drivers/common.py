@@ -103,6 +103,10 @@ class Observer:
 
         r, p, y = rpy(cmd.q_frd_to_ned)
         self.rec.commands.append((float(sent_t_s), float(cmd.thrust_01), r, p, y))
+        i = cmd.info or {}
+        if "timing_scale" in i:
+            self.rec.bounds.append((float(sent_t_s), i.get("timing_rate_hz"), i.get("timing_latency_s"),
+                                    float(i["timing_scale"]), i.get("push_bound_mps2"), i.get("closing_speed_bound_mps")))
 
     def on_state(self, old, new, reason, t_s):
         self.state = new
