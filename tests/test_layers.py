@@ -3,7 +3,7 @@ each other through any chain (function-level imports count: a lazy import is sti
 
 Floors, bottom up (a package's sub-floors order its insides the same way)::
 
-    0  messages frames config clock protocols (and the package itself)
+    0  messages frames config clock protocols runtime (and the package itself)
     1  perception tracking control
     2  io
     3  app  pipeline
@@ -22,7 +22,7 @@ PKG = Path(__file__).resolve().parents[1] / "companion"
 
 FLOORS = {
     "companion": 0, "companion.messages": 0, "companion.frames": 0, "companion.config": 0, "companion.clock": 0,
-    "companion.protocols": 0,
+    "companion.protocols": 0, "companion.runtime": 0,
     "companion.perception": 1, "companion.tracking": 1, "companion.control": 1,
     "companion.io": 2,
     "companion.app": 3, "companion.pipeline": 3,
@@ -34,7 +34,7 @@ FLOORS = {
 SUB_FLOORS = {
     "companion.sim": {"world": 0, "vehicle": 1, "px4": 2, "render": 3, "report": 3, "plots": 3, "campaign": 3, "drivers": 4},
     "companion.app": {"state": 0, "signals": 0, "core": 1, "watchdog": 2, "perception_worker": 1, "flight": 2,
-                      "ticker": 0, "supervisor": 3},
+                      "ticker": 0, "service": 0, "supervisor": 3},
 }
 
 

@@ -31,7 +31,6 @@ import logging
 import math
 import signal
 import threading
-import time
 
 from companion.app import core as C
 from companion.app import service
@@ -39,6 +38,7 @@ from companion.app.flight import FlightApp
 from companion.app.state import FlightState
 from companion.app.ticker import Ticker
 from companion.app.watchdog import CommandWatchdog
+from companion.clock import MONOTONIC as _HOST  # the stop budget is a host deadline, whatever clock the app flies on
 from companion.io.autopilot import LinkError
 from companion.io.sd_notify import SdNotifier
 
@@ -75,16 +75,16 @@ class App(FlightApp):
         self._threads_stop = threading.Event()
         self._threads: list = []
         self._tasks: dict[str, asyncio.Task] = {}
-        self.stop_requested_t_s: float | None = None  # time.monotonic() of the first stop request
+        self.stop_requested_t_s: float | None = None  # host-clock time of the first stop request
         self.left_running: list[str] = []  # threads still alive after the teardown (their join timed out)
 
     # ------------------------------------------------------------------ public API
     def request_stop(self, reason: str = "stop requested", t_s: float | None = None) -> None:
         """Thread- and signal-handler-safe: the loop hands back (if engaged) and ``run()`` returns.
-        ``t_s``: when the request arrived (``time.monotonic()``; default now)."""
+        ``t_s``: when the request arrived (the host's monotonic clock, ``companion.clock.MONOTONIC``; default now)."""
         if self._stop_reason is None:
             self._stop_reason = reason
-            self.stop_requested_t_s = time.monotonic() if t_s is None else t_s
+            self.stop_requested_t_s = _HOST.now() if t_s is None else t_s
         loop, ev = self._loop, self._stop_event
         if loop is not None and ev is not None and not loop.is_closed():
             loop.call_soon_threadsafe(ev.set)
@@ -207,13 +207,13 @@ class App(FlightApp):
 
     # ------------------------------------------------------------------ the way out
     def _left_s(self) -> float:
-        t0 = self.stop_requested_t_s if self.stop_requested_t_s is not None else time.monotonic()
-        return t0 + STOP_BUDGET_S - time.monotonic()
+        t0 = self.stop_requested_t_s if self.stop_requested_t_s is not None else _HOST.now()
+        return t0 + STOP_BUDGET_S - _HOST.now()
 
     async def _shutdown(self) -> None:
         reason = self._stop_reason or "shutdown"
         if self.stop_requested_t_s is None:
-            self.stop_requested_t_s = time.monotonic()
+            self.stop_requested_t_s = _HOST.now()
         log.info("stopping: %s", reason)
         self.notifier.send(*service.on_stop(reason))
         handback = self._tasks.get("hold-handback")
@@ -233,11 +233,11 @@ class App(FlightApp):
             t = self._tasks.get(name)
             if t is not None and not t.done():
                 t.cancel()
-        t_handback = time.monotonic()
+        t_handback = _HOST.now()
         self._stop_threads()
-        t_threads = time.monotonic()
+        t_threads = _HOST.now()
         self.link.close(wait_s=max(0.05, self._left_s()))
-        t_link = time.monotonic()
+        t_link = _HOST.now()
         self.left_running = [t.name for t in self._threads if t.is_alive()]
         if self.left_running:
             log.warning("still running after the stop budget: %s (the process ends without them)",
