@@ -111,17 +111,23 @@ def stamp(ns: int) -> str:
     return '{"sec":%d,"nsec":%d}' % divmod(int(ns), 1_000_000_000)
 
 
+_B64_SLICE = 3 * 65536  # a multiple of 3: the slices' base64 concatenates to the whole's
+
+
 def image_message(ns: int, fmt: str, data: bytes, wh: tuple[int, int]) -> bytes:
     """foxglove.CompressedImage (jpeg / png: ``data`` is the encoded file) or foxglove.RawImage
-    (bgr8: ``data`` the pixels), built as bytes: the base64 image is never re-scanned by json."""
-    b64 = base64.b64encode(data)
+    (bgr8: ``data`` the pixels), built as bytes: the base64 image is never re-scanned by json.
+    base64 holds the GIL: slices of 192 kB (~0.3 ms each) let the control loop in between,
+    where one call on a raw 960x544 frame would hold it ~3.6 ms."""
+    mv = memoryview(data)
+    b64 = [base64.b64encode(mv[i:i + _B64_SLICE]) for i in range(0, len(mv), _B64_SLICE)]
     if fmt == "bgr8":
         w, h = wh
         head = '{"timestamp":%s,"frame_id":"camera","width":%d,"height":%d,"encoding":"bgr8","step":%d,"data":"' % (
             stamp(ns), w, h, 3 * w)
     else:
         head = '{"timestamp":%s,"frame_id":"camera","format":"%s","data":"' % (stamp(ns), fmt)
-    return head.encode() + b64 + b'"}'
+    return b"".join([head.encode(), *b64, b'"}'])
 
 
 _SEG_PX = ",".join(['{"x":%d,"y":%d}'] * 8)  # a box's 4 segments, whole pixels (the detections)

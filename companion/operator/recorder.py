@@ -210,11 +210,11 @@ class Recorder:
         self._seq += 1
         self.counts[kind] = self.counts.get(kind, 0) + 1
 
-    def _encode(self, frame: Frame) -> bytes:
+    def _encode(self, frame: Frame) -> bytes | memoryview:
         fmt, ext = fl.IMAGE_FORMATS[self.cfg.image_format]
         img = np.ascontiguousarray(frame.image_bgr)
         if ext is None:
-            return img.tobytes()
+            return img.reshape(-1).data  # the pixels as they are, no copy
         import cv2
 
         params = [int(cv2.IMWRITE_JPEG_QUALITY), self.cfg.jpeg_quality] if ext == ".jpg" else [int(cv2.IMWRITE_PNG_COMPRESSION), 1]
