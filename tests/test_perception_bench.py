@@ -25,7 +25,7 @@ def test_bench_embedded_json(tmp_path):
     tl = res["tracking_loop"]
     assert tl["frames"] >= 3 and tl["median_ms"] > 0 and tl["fps_median"] > 0
     stages = tl["stages_median_ms"]["all_frames"]
-    for key in ("proposals_ms", "backbone_live_ms", "sampling_ms", "tracker_update_ms", "process_ms"):
+    for key in ("proposals_ms", "backbone_live_ms", "sampling_ms", "tracker_prepare_ms", "tracker_update_ms", "process_ms"):
         assert stages[key] > 0, key
 
 

@@ -6,7 +6,8 @@
 
 One worker process per tree (its own ``PYTHONPATH``, so each imports its own ``companion``), each
 running the product's tracking path as the app does on every frame -- ``tracker.mask_box()``,
-``perception.process(frame, mask)``, ``tracker.update(detections, image_bgr=frame)`` -- over the
+``perception.process(frame, mask)`` (with ``tracker.prepare(image, t_s)`` in a helper thread meanwhile
+when the tree's tracker has it), ``tracker.update(detections, image_bgr=frame)`` -- over the
 first 60 frames of ``shared/data/sot/person11`` resized to 960x544 (the tracker started from the
 annotated box, restarted at each pass), embedded detector of the ``indoor`` profile.  The parent
 tells the workers in turn (A, B, A, B ...) to run ``--chunk`` frames, so a load spike from other
@@ -24,6 +25,7 @@ import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 SEQ = "person11"
@@ -58,6 +60,8 @@ def _worker() -> int:
     imgs = [cv2.resize(cv2.imread(str(f)), WH, interpolation=cv2.INTER_AREA) for f in files]
     perc = build_perception(prof)
     trk = Tracker(prof.tracker, PinholeCamera.from_config(prof.camera))
+    prepare = getattr(trk, "prepare", None)  # as the app's perception stage: overlapped with process()
+    pool = ThreadPoolExecutor(max_workers=1) if prepare is not None else None
     state = {"i": len(imgs)}
 
     def frame():
@@ -70,8 +74,11 @@ def _worker() -> int:
         fr = Frame(t_s=i / 30.0, seq=i, image_bgr=imgs[i])
         w0, c0 = time.perf_counter(), time.process_time()
         mask = trk.mask_box()
+        fut = pool.submit(prepare, fr.image_bgr, fr.t_s) if pool is not None and mask is not None else None
         d = perc.process(fr, mask)
-        trk.update(d, image_bgr=imgs[i])
+        if fut is not None:
+            fut.result()
+        trk.update(d, image_bgr=fr.image_bgr)
         return time.perf_counter() - w0, time.process_time() - c0
 
     for _ in range(10):  # warm-up

@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import inspect
 import logging
+from concurrent.futures import ThreadPoolExecutor
 
 from companion.messages import Detections, Frame, TrackState
 
@@ -40,6 +41,18 @@ def image_kw(method, frame) -> dict:
 class PerceptionStage:
     def __init__(self, app):
         self.app = app  # a FlightApp: its tracker, perception, lock, counters, observers
+        self._prep_pool = None  # one thread: the tracker's pixel work while the detector runs
+
+    def _prepare(self, frame: Frame):
+        """Start ``tracker.prepare(image, t_s)`` (its pixel layers' work, which does not need the
+        detections) in a helper thread, so it overlaps ``perception.process`` on the same frame;
+        -> the future, or None when the tracker has no such step."""
+        prep = getattr(self.app.tracker, "prepare", None)
+        if prep is None or frame is None:
+            return None
+        if self._prep_pool is None:
+            self._prep_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracker-pixels")
+        return self._prep_pool.submit(prep, frame.image_bgr, frame.t_s)
 
     def capture(self, frame: Frame):
         """Take ``frame`` as the newest; -> the box to mask in its re-feed (None: no target)."""
@@ -58,6 +71,7 @@ class PerceptionStage:
         app = self.app
         if app.perception is None:
             return None
+        pixels = self._prepare(frame) if mask is not None else None
         try:
             return app.perception.process(frame, mask)
         except Exception as e:
@@ -65,6 +79,17 @@ class PerceptionStage:
             if app.counters.perception_errors <= 3:
                 log.error("perception failed on frame %d: %s", frame.seq, e)
             return None
+        finally:
+            if pixels is not None:
+                try:
+                    pixels.result()
+                except Exception as e:  # update() redoes the work and reports it
+                    log.debug("tracker prepare failed on frame %d: %s", frame.seq, e)
+
+    def close(self) -> None:
+        if self._prep_pool is not None:
+            self._prep_pool.shutdown(wait=True)
+            self._prep_pool = None
 
     def deliver(self, frame: Frame, dets: Detections) -> None:
         app = self.app

@@ -108,9 +108,13 @@ def _sequence(n: int = 60):
 
 
 def _tracking_loop(prof, perc, seconds: float) -> dict:
-    """The app's per-frame tracking path: ``tracker.mask_box()`` -> ``perception.process(frame, mask)``
-    -> ``tracker.update(detections, image_bgr=frame)``, over a real sequence (restarted from its
-    first annotated box at each pass), timed per frame and per stage (ms, medians)."""
+    """The app's per-frame tracking path (``app/perception_worker.py``): ``tracker.mask_box()`` ->
+    ``perception.process(frame, mask)`` with ``tracker.prepare(image, t_s)`` (the pixel layers'
+    work) in a helper thread meanwhile -> ``tracker.update(detections, image_bgr=frame)``, over a real
+    sequence (restarted from its first annotated box at each pass), timed per frame and per stage
+    (ms, medians)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import numpy as np
 
     from companion.frames import PinholeCamera
@@ -124,6 +128,13 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
     else:
         imgs, box, desc = seq
     trk = Tracker(prof.tracker, PinholeCamera.from_config(prof.camera))
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracker-pixels")
+
+    def prepare(image, t_s):
+        t = time.perf_counter()
+        trk.prepare(image, t_s)
+        return time.perf_counter() - t
+
     rows = []
     i, n_warm = len(imgs), 5
     t_end = None
@@ -134,9 +145,12 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
             i = 1
         frame = Frame(t_s=i / 30.0, seq=i, image_bgr=imgs[i])
         t0 = time.perf_counter()
-        d = perc.process(frame, trk.mask_box())
+        mask = trk.mask_box()
+        fut = pool.submit(prepare, frame.image_bgr, frame.t_s) if mask is not None else None
+        d = perc.process(frame, mask)
+        t_prep = fut.result() if fut is not None else 0.0
         t1 = time.perf_counter()
-        est = trk.update(d, image_bgr=imgs[i])
+        est = trk.update(d, image_bgr=frame.image_bgr)
         t2 = time.perf_counter()
         i += 1
         if n_warm > 0:
@@ -144,7 +158,8 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
             if n_warm == 0:
                 t_end = time.perf_counter() + seconds
             continue
-        rows.append({**perc.last_stages, "tracker_update_s": t2 - t1, "frame_s": t2 - t0,
+        rows.append({**perc.last_stages, "tracker_prepare_s": t_prep, "process_and_prepare_s": t1 - t0,
+                     "tracker_update_s": t2 - t1, "frame_s": t2 - t0,
                      "tracking": float(est.state.value == "tracking")})
         if len(rows) >= 3000:
             break
@@ -155,6 +170,7 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
         keys = sorted({k for r in sel for k in r if k.endswith("_s") and k != "frame_s"})
         return {k[:-2] + "_ms": round(1000 * float(np.median([r[k] for r in sel if k in r])), 2) for k in keys}
 
+    pool.shutdown(wait=True)
     full = [r for r in rows if r.get("full_search")]
     region = [r for r in rows if not r.get("full_search")]
     return {"sequence": desc, "frames": len(rows), "median_ms": round(med, 2),
@@ -163,7 +179,9 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
             "full_search_share": round(len(full) / len(rows), 3),
             "stages_median_ms": {"all_frames": stages(rows), "full_search_frames": stages(full),
                                  "gate_region_frames": stages(region)},
-            "note": "proposals run in a worker thread while the backbone runs: stages overlap"}
+            "note": "stages overlap: proposals run in the detector's worker thread while its backbone passes "
+                    "run, tracker_prepare (the pixel layers) in a helper thread meanwhile; tracker_update "
+                    "(association) follows"}
 
 
 def _time(fn, seconds: float, min_runs: int = 3) -> dict:

@@ -5,7 +5,7 @@ from :mod:`companion.perception.proposals` (at ``proposal_long_side_px``), the f
 strides 4 / 8 / 16 / 32 from the backbone run on the whole batch (live frame + masked copy) resized
 to ``feature_input`` (shipped profiles: 320x192; boxes do not depend on it, and the appearance
 pick rate on the real sequences was the same as at 480x272, see tools/appearance_embedded.py).  The proposals of the live
-frame run in a worker thread WHILE the backbone runs (OpenCV and torch both release the GIL), so
+frame run in a worker thread WHILE the backbone runs (OpenCV, ONNX Runtime and torch release the GIL), so
 on two cores the frame costs about max(proposals, backbone) instead of their sum.
 
 The tracking path (a mask box given: :meth:`EmbeddedDetector.detect_masked`), cheap without changing
@@ -13,8 +13,8 @@ what the tracker receives:
 
 * masked re-feed as a CROP (``masked_crop``): the masked copy is the neutral fill outside the mask
   box, so only box + ``masked_crop_margin_px`` network pixels go through the backbone, cut from the
-  SAME resized frame, in the SAME call, at the same scale, concurrently with the live frame (worker
-  thread); its origin is on the stride-32 grid (both grids coincide) and its sides inside the input
+  SAME resized frame, in the SAME call, at the same scale, right after the live frame's pass (both
+  passes in the calling thread while the worker thread runs the proposals, the longer part); its origin is on the stride-32 grid (both grids coincide) and its sides inside the input
   are padded by replication at every layer (continuing the flat fill).  The paper's "same batch"
   property -- this frame's target feature with no extra latency -- is kept; when the crop is the
   whole input it is literally stacked into the live frame's batch tensor.
@@ -223,13 +223,10 @@ class EmbeddedDetector:
         if crop.shape[:2] == small.shape[:2] and live is small:  # the crop is the whole input: one batch
             maps = self._timed(st, "backbone_live_s", self._forward, np.stack([small, crop]))
             live_maps, tmaps = [m[0] for m in maps], [m[1] for m in maps]
-        else:
+        else:  # both passes here, one after the other: the worker thread has the proposals
             rep = self.crop_replicate_sides(crop, (cx0, cy0))
-            fut = (self._pool.submit(self._timed, st, "backbone_crop_s", self._forward, crop[None], rep)
-                   if self._pool is not None else None)
             live_maps = [m[0] for m in self._timed(st, "backbone_live_s", self._forward, live[None])]
-            tmaps = [m[0] for m in (fut.result() if fut is not None
-                                    else self._timed(st, "backbone_crop_s", self._forward, crop[None], rep))]
+            tmaps = [m[0] for m in self._timed(st, "backbone_crop_s", self._forward, crop[None], rep)]
         b, s, p = (prop.result() if prop is not None
                    else self._timed(st, "proposals_s", self._propose, image, prior_box_xywh_px, full))
         st["detect_s"] = time.perf_counter() - t0

@@ -112,6 +112,8 @@ class NccTemplate(_Layer):
 
 
 class CsrtTemplate(_Layer):
+    prior_free = True  # locate() tracks from its own state: the prior box is not read (Tracker.prepare)
+
     def __init__(self, cfg, factory):
         super().__init__(cfg)
         self._factory = factory

@@ -44,6 +44,7 @@ from companion.tracking.choice import Choice
 from companion.tracking.click import click_start
 from companion.tracking.ekf import BoxEkf
 from companion.tracking.memory import AppearanceMemory
+from companion.tracking.pixels import PixelPhase, PixelSnapshot
 from companion.tracking.scoring import centre_gate, combined_scores, iou_one_to_many, valid_boxes
 
 
@@ -56,7 +57,7 @@ def _box_or_none(b) -> np.ndarray | None:
     return a
 
 
-class Tracker(Choice):
+class Tracker(Choice, PixelPhase):
     """``Tracker(cfg: TrackerConfig, camera: PinholeCamera | None, refiner="auto", learned="auto")``.
 
     ``refiner="auto"`` builds the profile's template layer (None when it is off), ``learned="auto"``
@@ -280,35 +281,11 @@ class Tracker(Choice):
                     est = self._estimate(t)
                     self._hook("update", est, detections=detections, img=image_bgr is not None)
                     return est
-                # no _advance here: phase 1 only reads the state (the commit advances it), so the
-                # state changes exactly where the call hook records them and a replay re-issuing the
-                # recorded calls integrates the filter over the same steps
-                use_tmpl = self.refiner is not None and image_bgr is not None and self.refiner.ready
-                use_dcf = self.learned is not None and image_bgr is not None and self.learned.ready
-                prior = None
-                if use_tmpl or use_dcf:
-                    if self.state != TrackState.TRACKING or self._last_box is None:
-                        prior = self.ekf.box
-                        prior[:2] -= self._motion_since(t)
-                    else:
-                        prior = self._last_box.copy()
-                # the learned layer looks where a re-detection was proposed (it confirms or not)
-                dcf_prior = self._candidate.copy() if self._candidate is not None else prior
-                gen = self._gen
-            # Phase 2, unlocked: the template learns the previous frame's fused box (deferred to
-            # here so that nothing runs after the commit: a recording's call order stays the order
-            # in which the state changed), then layer 4, its own estimate of the box in this frame.
-            pending, self._pending_learn = self._pending_learn, None
-            if pending is not None and pending[0] == gen:
-                if self.refiner is not None and pending[1] is not None:
-                    self.refiner.learn(pending[1], pending[2])
-                if self.learned is not None:
-                    self.learned.learn(pending[2])  # on the features it kept from that frame's window
-            tmpl_box, tmpl_conf = (None, 0.0)
-            if use_tmpl:
-                image_bgr = np.array(image_bgr, copy=True)  # kept for the deferred learn: the camera may reuse its buffer
-                tmpl_box, tmpl_conf = self.refiner.locate(image_bgr, prior)
-            dcf_res = self.learned.locate(image_bgr, dcf_prior) if use_dcf else None
+                snap = self._snapshot(t, image_bgr)
+            # Phase 2, unlocked: the pixel layers (companion/tracking/pixels.py; done already when
+            # prepare() ran on this image while the detector did)
+            image_bgr, tmpl_box, tmpl_conf, dcf_res, snap = self._pixel_phase(image_bgr, snap)
+            gen, use_tmpl = snap.gen, snap.use_tmpl
             with self._lock:  # phase 3: association + EKF update, atomic
                 if gen != self._gen or self.state == TrackState.IDLE:
                     est = self._estimate(t)  # released / re-selected meanwhile: drop this frame
@@ -318,6 +295,22 @@ class Tracker(Choice):
                         self._pending_learn = (gen, image_bgr if use_tmpl else None, learn_box)
                 self._hook("update", est, detections=detections, img=image_bgr is not None)
             return est
+
+    def _snapshot(self, t: float, image_bgr) -> PixelSnapshot:
+        """Phase 1, under the state lock: which pixel layers run on this frame and their priors.  No
+        _advance here: phase 1 only reads the state (the commit advances it), so the state changes
+        exactly where the call hook records them and a replay re-issuing the recorded calls
+        integrates the filter over the same steps."""
+        use_tmpl = self.refiner is not None and image_bgr is not None and self.refiner.ready
+        use_dcf = self.learned is not None and image_bgr is not None and self.learned.ready
+        if self.state != TrackState.TRACKING or self._last_box is None:
+            prior = self.ekf.box
+            prior[:2] -= self._motion_since(t)
+        else:
+            prior = self._last_box.copy()
+        # the learned layer looks where a re-detection was proposed (it confirms or not)
+        dcf_prior = self._candidate.copy() if self._candidate is not None else prior
+        return PixelSnapshot(self._gen, use_tmpl, use_dcf, prior, dcf_prior)
 
     def _commit(self, detections: Detections, t: float, tmpl_box, tmpl_conf: float, use_tmpl: bool, dcf_res=None):
         """Under the state lock: score, choose, fuse; returns (estimate, box for the layers to learn)."""
