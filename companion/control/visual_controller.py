@@ -11,6 +11,10 @@ an :class:`AttitudeThrust` for PX4 (q FRD->NED, thrust 0..1).  What it promises:
 * COASTING: the forward push decays as exp(-t_coast / coast_decay_s); lateral, vertical and yaw
   corrections keep running on the EKF prediction, never exceed, per axis, the magnitude they had
   at the last TRACKING step, and fade with the same factor (so the vehicle levels out smoothly).
+* Altitude guard (:mod:`altitude`): the desired force's vertical part is bounded so that the vehicle
+  stays between ``altitude.floor_m`` and ``altitude.ceiling_m`` above the ground, in both modes.
+* Rate / latency-aware (:mod:`timing`): the perception rate and latency measured online scale the
+  image gains, the forward push and the closing-speed bounds (``info["timing_scale"]``).
 * LOST, IDLE or no estimate: level at hover thrust on the current heading (source "level-out").
 * Non-finite IMU / estimate / result: the same level/hover command with source "fallback" and
   ``info["reason"]``; nothing non-finite ever leaves ``step``.
