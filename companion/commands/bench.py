@@ -131,9 +131,9 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracker-pixels")
 
     def prepare(image, t_s):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         trk.prepare(image, t_s)
-        return time.perf_counter() - t
+        return time.perf_counter() - t, time.thread_time() - c
 
     rows = []
     i, n_warm = len(imgs), 5
@@ -144,22 +144,23 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
             trk.select_box(box, d, image_bgr=imgs[0])
             i = 1
         frame = Frame(t_s=i / 30.0, seq=i, image_bgr=imgs[i])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         mask = trk.mask_box()
         fut = pool.submit(prepare, frame.image_bgr, frame.t_s) if mask is not None else None
         d = perc.process(frame, mask)
-        t_prep = fut.result() if fut is not None else 0.0
+        t_prep, c_prep = fut.result() if fut is not None else (0.0, 0.0)
         t1 = time.perf_counter()
         est = trk.update(d, image_bgr=frame.image_bgr)
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         i += 1
         if n_warm > 0:
             n_warm -= 1
             if n_warm == 0:
                 t_end = time.perf_counter() + seconds
             continue
-        rows.append({**perc.last_stages, "tracker_prepare_s": t_prep, "process_and_prepare_s": t1 - t0,
-                     "tracker_update_s": t2 - t1, "frame_s": t2 - t0,
+        rows.append({**perc.last_stages, "tracker_prepare_s": t_prep, "tracker_prepare_cpu_s": c_prep,
+                     "process_and_prepare_s": t1 - t0, "tracker_update_s": t2 - t1, "frame_s": t2 - t0,
+                     "frame_cpu_s": c2 - c0,
                      "tracking": float(est.state.value == "tracking")})
         if len(rows) >= 3000:
             break
@@ -181,7 +182,8 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
                                  "gate_region_frames": stages(region)},
             "note": "stages overlap: proposals run in the detector's worker thread while its backbone passes "
                     "run, tracker_prepare (the pixel layers) in a helper thread meanwhile; tracker_update "
-                    "(association) follows"}
+                    "(association) follows. *_ms: wall; *_cpu_ms: the stage's thread CPU (its work, "
+                    "whatever the load); frame_cpu_ms: the process's CPU per frame, all threads"}
 
 
 def _time(fn, seconds: float, min_runs: int = 3) -> dict:

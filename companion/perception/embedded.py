@@ -99,11 +99,14 @@ class EmbeddedDetector:
 
     @staticmethod
     def _timed(stages: dict, key: str, fn, *args):
-        t0 = time.perf_counter()
+        """``fn(*args)``, its wall seconds in ``stages[key]`` and its thread CPU seconds in
+        ``stages[key - "_s" + "_cpu_s"]`` (the work itself, whatever the machine's load)."""
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             return fn(*args)
         finally:
             stages[key] = time.perf_counter() - t0
+            stages[key[:-2] + "_cpu_s"] = time.thread_time() - c0
 
     def request_full_search(self) -> None:
         """Make the next frame with a prior search the whole frame (re-detection), thread-safe."""
