@@ -145,15 +145,37 @@ class TrackerConfig(_Section):
     template_lead: bool = False
     template_lead_patience_s: NonNeg = 0.5
     # Beyond the paper: the learned-online layer (companion/tracking/learned.py), a correlation filter
-    # on the backbone's features of a search window.  It scores boxes (lambda_dcf * IOU(b_dcf, b)),
-    # places the box, and decides the state: TRACKING only while its correlation peak is at least
-    # dcf_confidence_min of its running mean on this target (else COASTING).  lambda_dcf = 0: off.
+    # on the backbone's features of a search window.  While it sees the target (peak-to-sidelobe
+    # ratio >= dcf_psr_min) it scores boxes (lambda_dcf * IOU(b_dcf, b)) and places the box; the state
+    # is TRACKING only when it sees the target where the box is (else COASTING).  lambda_dcf = 0: off.
     lambda_dcf: NonNeg = 0.0
-    dcf_confidence_min: Unit = 0.5
+    dcf_psr_min: NonNeg = 10.0
     # lambda_ekf when the tracker has had no gyro (None = lambda_ekf): on video without rate input
     # the constant-velocity prediction alone is a weak cue (companion eval --ablation shows it).
     lambda_ekf_no_gyro: NonNeg | None = None
     ekf: EkfConfig = EkfConfig()
+
+    @model_validator(mode="after")
+    def _every_field_acts(self) -> "TrackerConfig":
+        """A field the configured layers never read, set to anything but its default, would be
+        silently ignored: refuse it."""
+        unread = []
+        if self.template_backend != "ncc":
+            unread += ["template_learn_rate", "template_search_factor"]
+        if self.template_backend in ("ncc", "off"):
+            unread += ["template_reinit_iou"]
+        if self.template_backend != "nanotrack":
+            unread += ["template_weights_dir"]
+        if not self.template_lead:
+            unread += ["template_lead_patience_s"]
+        if self.lambda_dcf <= 0:
+            unread += ["dcf_psr_min"]
+        bad = [k for k in unread if getattr(self, k) != type(self).model_fields[k].default]
+        if bad:
+            raise ValueError(f"ignored with this tracker configuration (template_backend = {self.template_backend!r}, "
+                             f"template_lead = {self.template_lead}, lambda_dcf = {self.lambda_dcf:g}): "
+                             + ", ".join(f"tracker.{k}" for k in bad))
+        return self
 
     @model_validator(mode="after")
     def _nanotrack_needs_weights(self) -> "TrackerConfig":

@@ -49,31 +49,29 @@ class Choice:
                 self._score = float(tmpl_conf)
         return chosen, best, from_proposal
 
-    def _choose_learned(self, boxes, s, terms, res, tmpl_box, tmpl_conf, use_tmpl):
-        """The learned layer decides: while its filter is confident (peak >= dcf_confidence_min of
-        its running mean on the target) the target
-        is where it peaks -- the best proposal agreeing with it gives the size, the template layer
-        refines, the box is centred between them and the peak; else no box (COASTING), and the best
-        box scoring ``reacquire_score_min`` becomes where the filter looks next frame."""
+    def _choose_learned(self, boxes, s, terms, res, t, tmpl_box, tmpl_conf, use_tmpl):
+        """With the learned layer: its filter *sees* the target when its peak-to-sidelobe ratio is
+        at least ``dcf_psr_min``; then it scores the boxes (``lambda_dcf * IOU(b_dcf, b)``) and the
+        paper's choice runs on those scores.  The frame is *confirmed* (TRACKING) only when the filter
+        sees the target and the chosen box agrees with its peak (IOU >= ``template_fuse_min_iou``:
+        the box is then centred between them), or when the filter sees it and no box was chosen
+        (the filter carries it).  A chosen box the filter does not confirm still moves the estimate
+        but is reported as COASTING; a confident filter that disagrees with the chosen box leads.
+        Returns (box, best, from_proposal, confirmed)."""
         cfg = self.cfg
-        self._candidate = None
-        if res.confidence < cfg.dcf_confidence_min:
-            best = int(np.argmax(s)) if len(s) else -1
-            if self.state != TrackState.TRACKING and best >= 0 and np.isfinite(s[best]) and s[best] >= cfg.reacquire_score_min:
-                self._candidate = boxes[best].copy()
-            self.last_terms = {k: (v[best] if best >= 0 and len(v) else 0.0) for k, v in terms.items()}
-            return None, best, False
+        seen = res.psr >= cfg.dcf_psr_min
         iou_d = iou_one_to_many(res.box, boxes)
-        if len(boxes):
+        if seen and len(boxes):
             terms["dcf"] = cfg.lambda_dcf * iou_d
             s = s + terms["dcf"]
-        s = np.where(iou_d >= cfg.template_fuse_min_iou, s, -np.inf)  # only boxes where the filter sees the target
-        best = int(np.argmax(s)) if len(s) else -1
-        from_proposal = best >= 0 and bool(np.isfinite(s[best]))
-        base = boxes[best].copy() if from_proposal else np.asarray(res.box, float)
-        self._score = float(s[best]) if from_proposal else float(res.confidence)
-        self.last_terms = {k: (v[best] if from_proposal else 0.0) for k, v in terms.items()}
+        chosen, best, from_proposal = self._choose(boxes, s, terms, t, tmpl_box, tmpl_conf, use_tmpl)
+        if not seen:
+            return chosen, best, from_proposal, False
+        if chosen is not None and iou_one_to_many(res.box, np.asarray(chosen, float)[None])[0] >= cfg.template_fuse_min_iou:
+            c = 0.5 * (chosen[:2] + chosen[2:] / 2 + res.box[:2] + res.box[2:] / 2)
+            return np.array([c[0] - chosen[2] / 2, c[1] - chosen[3] / 2, chosen[2], chosen[3]]), best, from_proposal, True
+        box = np.asarray(res.box, float)  # the filter leads: its peak, the prior's size (the template refines)
         if use_tmpl:
-            base = self.refiner.fuse(base, tmpl_box, tmpl_conf, True)
-        c = 0.5 * (base[:2] + base[2:] / 2 + res.box[:2] + res.box[2:] / 2)
-        return np.array([c[0] - base[2] / 2, c[1] - base[3] / 2, base[2], base[3]]), best, from_proposal
+            box = self.refiner.fuse(box, tmpl_box, tmpl_conf, True)
+        self._score = float(res.psr)
+        return box, -1, False, True

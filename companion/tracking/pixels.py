@@ -43,7 +43,7 @@ class PixelPhase:
         if pending is not None and pending[0] == snap.gen:
             if self.refiner is not None and pending[1] is not None:
                 self.refiner.learn(pending[1], pending[2])
-            if self.learned is not None:
+            if self.learned is not None and pending[3]:  # confirmed frames only: the filter stays a witness
                 self.learned.learn(pending[2])  # on the features it kept from that frame's window
         tmpl_box, tmpl_conf = (None, 0.0)
         if snap.use_tmpl:

@@ -90,7 +90,7 @@ class Tracker(Choice, PixelPhase):
         self._pix_lock = threading.Lock()  # the template layer's pixel work; order: _pix_lock -> _lock
         self._gen = 0  # bumped by every reset: an update that straddles a select/release is dropped
         self._gyro_seen = False  # any finite gyro sample yet (platform property: kept across targets)
-        self._pending_learn = None  # (gen, image, box) the template learns before the next locate
+        self._pending_learn = None  # (gen, image, box, confirmed) the layers learn before the next locate
         self._reset()
 
     # ------------------------------------------------------------------ helpers
@@ -292,7 +292,8 @@ class Tracker(Choice, PixelPhase):
                 else:
                     est, learn_box = self._commit(detections, t, tmpl_box, tmpl_conf, use_tmpl, dcf_res)
                     if learn_box is not None:  # learnt at the start of the next update (or never, on a reset)
-                        self._pending_learn = (gen, image_bgr if use_tmpl else None, learn_box)
+                        self._pending_learn = (gen, image_bgr if use_tmpl else None, learn_box,
+                                               est.state == TrackState.TRACKING)
                 self._hook("update", est, detections=detections, img=image_bgr is not None)
             return est
 
@@ -308,8 +309,15 @@ class Tracker(Choice, PixelPhase):
             prior[:2] -= self._motion_since(t)
         else:
             prior = self._last_box.copy()
-        # the learned layer looks where a re-detection was proposed (it confirms or not)
-        dcf_prior = self._candidate.copy() if self._candidate is not None else prior
+        # the learned layer looks where the filter predicts the target (the prior's size), or where
+        # a re-detection was proposed (it confirms or not)
+        if self._candidate is not None:
+            dcf_prior = self._candidate.copy()
+        else:
+            dcf_prior = prior.copy()
+            p = self.ekf.box
+            ahead = max(0.0, t - self._t) if self._t is not None else 0.0  # no predict since (video)
+            dcf_prior[:2] = p[:2] - self._motion_since(t) + self.ekf.velocity * ahead + p[2:] / 2 - prior[2:] / 2
         return PixelSnapshot(self._gen, use_tmpl, use_dcf, prior, dcf_prior)
 
     def _commit(self, detections: Detections, t: float, tmpl_box, tmpl_conf: float, use_tmpl: bool, dcf_res=None):
@@ -341,10 +349,24 @@ class Tracker(Choice, PixelPhase):
             factor = 0.0
         gate = centre_gate(boxes, pred, factor) if len(boxes) else np.zeros(0, bool)
         s = np.where(gate, s, -np.inf)
+        confirmed = True
         if dcf_res is not None:
-            chosen, best, from_proposal = self._choose_learned(boxes, s, terms, dcf_res, tmpl_box, tmpl_conf, use_tmpl)
+            chosen, best, from_proposal, confirmed = self._choose_learned(boxes, s, terms, dcf_res, t, tmpl_box,
+                                                                          tmpl_conf, use_tmpl)
         else:
             chosen, best, from_proposal = self._choose(boxes, s, terms, t, tmpl_box, tmpl_conf, use_tmpl)
+        if chosen is not None and not confirmed:
+            # a box the learned layer does not confirm: the estimate follows it, the state says COASTING
+            # (no measurement, no appearance or filter learning, the coast timeout runs on)
+            z = chosen.copy()
+            z[:2] += lag
+            self.ekf.update(z)
+            self._last_box = chosen
+            if self.state == TrackState.TRACKING:
+                self.state = TrackState.COASTING
+            self._advance(t, None)
+            self._measured = None
+            return self._estimate(t), (chosen.copy() if use_tmpl else None)
         if chosen is None:
             if self.state == TrackState.TRACKING:
                 self.state = TrackState.COASTING
