@@ -157,24 +157,20 @@ class TrackerConfig(_Section):
 
     @model_validator(mode="after")
     def _every_field_acts(self) -> "TrackerConfig":
-        """A field the configured layers never read, set to anything but its default, would be
-        silently ignored: refuse it."""
+        """A field only another template backend reads, set to anything but its default, would be
+        silently ignored: refuse it (a layer switched off -- backend "off", a weight 0 -- is not an
+        error: the ablation switches layers off on any profile)."""
         unread = []
-        if self.template_backend != "ncc":
+        if self.template_backend in ("csrt", "nanotrack"):
             unread += ["template_learn_rate", "template_search_factor"]
-        if self.template_backend in ("ncc", "off"):
+        if self.template_backend == "ncc":
             unread += ["template_reinit_iou"]
-        if self.template_backend != "nanotrack":
+        if self.template_backend in ("ncc", "csrt"):
             unread += ["template_weights_dir"]
-        if not self.template_lead:
-            unread += ["template_lead_patience_s"]
-        if self.lambda_dcf <= 0:
-            unread += ["dcf_psr_min"]
         bad = [k for k in unread if getattr(self, k) != type(self).model_fields[k].default]
         if bad:
-            raise ValueError(f"ignored with this tracker configuration (template_backend = {self.template_backend!r}, "
-                             f"template_lead = {self.template_lead}, lambda_dcf = {self.lambda_dcf:g}): "
-                             + ", ".join(f"tracker.{k}" for k in bad))
+            raise ValueError(f"template_backend = {self.template_backend!r} ignores "
+                             + ", ".join(f"tracker.{k}" for k in bad) + " (remove them, or pick the backend that reads them)")
         return self
 
     @model_validator(mode="after")

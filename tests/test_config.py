@@ -190,3 +190,17 @@ def test_paper_mode_profile_without_standoff_fields_validates_and_round_trips(tm
     assert load_profile(g).model_dump() == p.model_dump()
     with pytest.raises(ProfileError, match="ignores controller.standoff.gain_size_mps2"):
         p.with_overrides({"controller.standoff.gain_size_mps2": 3.0})
+
+
+def test_a_template_field_only_another_backend_reads_is_refused():
+    import pytest
+    from pydantic import ValidationError
+
+    from companion.config import TrackerConfig
+
+    with pytest.raises(ValidationError, match="template_search_factor"):
+        TrackerConfig(template_backend="csrt", template_search_factor=4.0)
+    with pytest.raises(ValidationError, match="template_reinit_iou"):
+        TrackerConfig(template_backend="ncc", template_reinit_iou=0.3)
+    TrackerConfig(template_backend="off", template_reinit_iou=0.3)  # switched off: not an error
+    TrackerConfig(template_backend="ncc", template_search_factor=4.0)

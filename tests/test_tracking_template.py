@@ -78,7 +78,7 @@ def test_template_lead_rejects_a_disagreeing_distractor(lead):
     # The target moves right; its own proposal disappears and a distractor proposal appears beside
     # it, overlapping the last box a little (IOU term > accept_score_min).  Template-led: the
     # distractor is not chosen, the template carries; without it the tracker jumps.
-    cfg = _cfg(template_lead=lead, accept_score_min=0.3, lambda_ekf=0.0, **({"template_lead_patience_s": 1.0} if lead else {}))
+    cfg = _cfg(template_lead=lead, template_lead_patience_s=1.0, accept_score_min=0.3, lambda_ekf=0.0)
     tr = Tracker(cfg, None, refiner=build_template_layer(cfg))
     tr.select_point(_dets(0.0, 0, [[100, 100, 20, 30]]), 110, 115, image_bgr=_image(100, 100))
     est = tr.update(_dets(0.1, 1, [[88, 104, 20, 30]]), image_bgr=_image(103, 100))

@@ -60,8 +60,9 @@ def sim_profile(profile, *, perception: str, width: int | None, height: int | No
             ov["controller.standoff.size_noise_px"] = cc.standoff.size_noise_px * sx
     if perception == "oracle":
         # oracle = the true box (+ the profile's noise) as the tracker's input, to test control alone:
-        # the pixel template layer would re-estimate that box from the image, so it is switched off.
+        # the pixel layers (template, learned) would re-estimate that box from the image: switched off.
         ov["tracker.lambda_template"] = 0.0
+        ov["tracker.lambda_dcf"] = 0.0
         ov["tracker.template_backend"] = "off"
         ov["tracker.template_carry"] = False
         ov["perception.backend"] = "oracle"
