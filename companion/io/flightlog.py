@@ -290,15 +290,19 @@ def _records(path: Path, state: dict) -> Iterator[tuple[str, Any]]:
             state["torn"] = True
 
 
-def iter_events(files: list[Path], images: bool = False, torn: list | None = None) -> Iterator[dict]:
+def iter_events(files: list[Path], images: bool = False, torn: list | None = None,
+                meta: list | None = None) -> Iterator[dict]:
     """Every message as a dict (payload + ``k`` = kind), in the order written.  With ``images`` a
     /companion/detections event whose frame image was recorded carries ``image_msg`` (the decoded
-    camera message: ``format`` / ``encoding``, ``data`` base64, ...)."""
+    camera message: ``format`` / ``encoding``, ``data`` base64, ...).  Cut files are appended to
+    ``torn``, metadata records to ``meta``."""
     for path in files:
         state: dict = {}
         last_image: bytes | None = None
         for kind, r in _records(path, state):
             if kind == "meta":
+                if meta is not None:
+                    meta.append(r)
                 continue
             if kind == "image":
                 last_image = r.data
@@ -317,23 +321,16 @@ def iter_events(files: list[Path], images: bool = False, torn: list | None = Non
 
 
 def read_flightlog(path: str | os.PathLike) -> FlightLog:
-    """Metadata and every non-image event of a recording (a directory or one .mcap file)."""
+    """Metadata and every non-image event of a recording (a directory or one .mcap file), in one pass."""
     files = segment_files(path)
-    meta: dict[str, Any] | None = None
-    close = None
-    for f in files:
-        state: dict = {}
-        for kind, r in _records(f, state):
-            if kind == "meta":
-                if r.name == META and meta is None:
-                    meta = _decode_meta(r.metadata)
-                elif r.name == CLOSE_META:
-                    close = _decode_meta(r.metadata)
+    torn: list = []
+    records: list = []
+    events = list(iter_events(files, images=False, torn=torn, meta=records))
+    meta = next((_decode_meta(r.metadata) for r in records if r.name == META), None)
+    close = next((_decode_meta(r.metadata) for r in reversed(records) if r.name == CLOSE_META), None)
     if meta is None or not str(meta.get("format", "")).startswith("companion-flightlog/"):
         raise FlightLogError(f"{files[0]}: unknown format {None if meta is None else meta.get('format')!r} "
                              f"(no {META!r} metadata of a companion recording)")
-    torn: list = []
-    events = list(iter_events(files, images=False, torn=torn))
     return FlightLog(Path(path), files, meta, close, events, len(torn))
 
 
