@@ -9,8 +9,8 @@ to the stride-8 grid), each divided by its mean cell norm so both layers weigh a
 
 One backbone pass per frame: ``locate`` runs the filter on this frame's window and keeps its
 spectrum; ``learn`` (the next frame, with the box the tracker chose) trains on that same spectrum
-with the label moved to where that box lies in the window (no second pass).  The layer reports where the peak is, how sure it is (peak value and peak-to-sidelobe
-ratio) and, for any box, the response at its centre (the proposals' DCF score).
+with the label moved to where that box lies in the window (no second pass).  The layer reports where the peak is and how sure it is (peak value and peak-to-sidelobe
+ratio); the tracker scores the proposals by their IOU with the box at the peak.
 """
 
 from __future__ import annotations
@@ -32,14 +32,11 @@ SIGMA_TARGET = 0.1  # label std, in target sizes (KCF / ECO's output sigma facto
 @dataclass
 class DcfResult:
     """One frame's filter output.  ``box``: the prior's size at the peak (px); ``peak``: r_max;
-    ``psr``: peak-to-sidelobe ratio; ``confidence``: the peak relative to its usual value on this
-    target (a scale-free confidence: targets differ in how well they correlate); the window geometry
-    for :meth:`DeepDcf.box_scores`."""
+    ``psr``: peak-to-sidelobe ratio; the response map and the window's centre and cell size (px)."""
 
     box: np.ndarray
     peak: float
     psr: float
-    confidence: float  # peak / the filter's running mean of its peaks on the target (1 = as usual)
     response: np.ndarray
     centre_xy: tuple[float, float]
     cell_px: float
@@ -110,8 +107,7 @@ class DeepDcf:
         self.backbone = backbone or _Backbone.get()
         self.cells = SIDE_PX // STRIDE
         self.filter: CorrelationFilter | None = None
-        self._last = None  # (spectrum, centre_xy, cell_px, peak) of the last window seen
-        self.peak_ref: float | None = None  # running mean of the peaks of the windows learned from
+        self._last = None  # (spectrum, centre_xy, cell_px) of the last window seen
 
     @property
     def ready(self) -> bool:
@@ -120,7 +116,6 @@ class DeepDcf:
     def reset(self) -> None:
         self.filter = None
         self._last = None
-        self.peak_ref = None
 
     def _side(self, box) -> float:
         return self.window_factor * math.sqrt(max(box[2], 1.0) * max(box[3], 1.0))
@@ -138,7 +133,6 @@ class DeepDcf:
         x = self._extract(image_bgr, c, side)
         self.filter.learn(x)
         self._last = None
-        self.peak_ref = None
 
     def locate(self, image_bgr, prior_box) -> DcfResult:
         b = np.asarray(prior_box, float)
@@ -149,42 +143,18 @@ class DeepDcf:
         dy, dx, v = peak_subcell(r)
         cell = side / self.cells
         nc = (c[0] + dx * cell, c[1] + dy * cell)
-        self._last = (self.filter.last_zf, c, cell, v)
-        conf = 1.0 if not self.peak_ref else v / self.peak_ref
+        self._last = (self.filter.last_zf, c, cell)
         return DcfResult(box=np.array([nc[0] - b[2] / 2, nc[1] - b[3] / 2, b[2], b[3]]), peak=v, psr=psr(r),
-                         confidence=float(conf), response=r, centre_xy=c, cell_px=cell)
+                         response=r, centre_xy=c, cell_px=cell)
 
     def learn(self, box) -> None:
         """Train on the last located window with the label at ``box``'s centre (shifted label)."""
         if self._last is None or not self.ready:
             return
-        zf, c, cell, peak = self._last
-        # the reference peak averages like the filter itself (same rate): what "usual" means for it
-        self.peak_ref = peak if self.peak_ref is None else (1 - self.eta) * self.peak_ref + self.eta * peak
+        zf, c, cell = self._last
         b = np.asarray(box, float)
         d = ((b[1] + b[3] / 2 - c[1]) / cell, (b[0] + b[2] / 2 - c[0]) / cell)
         self._last = None
         if abs(d[0]) > self.cells / 2 or abs(d[1]) > self.cells / 2:
             return  # the box is outside the window: nothing of it to learn from here
         self.filter.learn_spectrum(zf, d)
-
-    @staticmethod
-    def box_scores(res: DcfResult, boxes_xywh: np.ndarray) -> np.ndarray:
-        """(N,) the response at each box's centre (bilinear on the circular map; 0 outside the window)."""
-        b = np.asarray(boxes_xywh, float).reshape(-1, 4)
-        if not len(b):
-            return np.zeros(0)
-        m = res.response.shape[0]
-        gy = (b[:, 1] + b[:, 3] / 2 - res.centre_xy[1]) / res.cell_px
-        gx = (b[:, 0] + b[:, 2] / 2 - res.centre_xy[0]) / res.cell_px
-        inside = (np.abs(gy) < m / 2) & (np.abs(gx) < m / 2) & np.isfinite(gx) & np.isfinite(gy)
-        gy, gx = np.where(inside, gy, 0.0), np.where(inside, gx, 0.0)
-        y0, x0 = np.floor(gy), np.floor(gx)
-        fy, fx = gy - y0, gx - x0
-        r = res.response
-        y0 = y0.astype(int) % m
-        x0 = x0.astype(int) % m
-        y1, x1 = (y0 + 1) % m, (x0 + 1) % m
-        v = ((1 - fy) * (1 - fx) * r[y0, x0] + (1 - fy) * fx * r[y0, x1] + fy * (1 - fx) * r[y1, x0]
-             + fy * fx * r[y1, x1])
-        return np.where(inside, v, 0.0)
