@@ -200,3 +200,34 @@ def test_a_file_cut_by_a_kill_reads_up_to_its_last_complete_chunk(tmp_path):
             seqs = [e["frame_seq"] for e in log.events if e["k"] == "det"]
             assert seqs == list(range(1, len(seqs) + 1))
             assert all(e["image"] for e in log.events if e["k"] == "det")  # every image before the cut kept
+
+
+def test_a_lockstep_flight_recorded_on_simulated_time_replays_exactly(tmp_path):
+    """The simulator's clock starts near 0: log times are the wall clock at the first message plus
+    simulated time since (never 0 / 1970), payloads keep the simulated t_s, and the replay
+    re-issues every tracker call with the same results."""
+    from companion.eval.replay import replay_recording
+    from companion.sim.drivers.fly import fly
+
+    t0_ns = time.time_ns()
+    fly(None, "park-run", 0, perception="oracle", video=False, duration_s=1.0, out_dir=tmp_path / "sim",
+        width=160, height=96, record_dir=str(tmp_path / "rec"), echo=lambda *a: None,
+        overrides={"record.image_format": "raw"})  # lossless: the tracker's pixel layer sees the same pixels
+    (path,) = sorted((tmp_path / "rec").glob("*.mcap"))
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        stats = reader.get_summary().statistics
+        att = [(m.log_time, json.loads(m.data)["t_s"]) for _, _, m in reader.iter_messages(topics=["/companion/attitude"])]
+    assert t0_ns - 10**9 < stats.message_start_time < time.time_ns()
+    assert len(att) > 50
+    (l0, s0), (l1, s1) = att[0], att[-1]
+    assert (l1 - l0) / 1e9 == pytest.approx(s1 - s0, abs=1e-6)  # simulated seconds, on the log's time axis
+    rec = load_recording(tmp_path / "rec")
+    assert rec.manifest["closed"] is True
+    res = replay_recording(rec)
+    assert res["mode"] == "calls" and res["skipped_calls"] == 0 and res["replayed"] >= 20
+    for r in res["rows"]:
+        assert r["replay_state"] == r["live_state"]
+        if r["live_state"] in ("tracking", "coasting"):
+            np.testing.assert_allclose(r["replay_box"], r["live_box"], atol=1e-6)
+    assert res["predict_max_abs_px"] < 1e-6
