@@ -322,3 +322,25 @@ def test_onnxruntime_detector_matches_torch_detector():
             assert np.abs(da.target_feature - db.target_feature).max() < 1e-5
     a.detector.close()
     b.detector.close()
+
+
+def test_proposal_helpers_equal_opencv_and_numpy():
+    """The fast paths inside the proposals give exactly what the plain calls give: one Sobel pair
+    for the three Canny maps, all bounding rects at once, unique rows through int64 keys."""
+    import cv2
+
+    from companion.perception.proposals import CANNY_THRESHOLDS, _bounding_rects, _unique_rows
+
+    img = big_scene()
+    gray = cv2.cvtColor(cv2.resize(img, (480, 272), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2GRAY)
+    dx = cv2.Sobel(gray, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    dy = cv2.Sobel(gray, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    for lo, hi in CANNY_THRESHOLDS:
+        e = cv2.Canny(gray, lo, hi)
+        assert np.array_equal(cv2.Canny(dx, dy, lo, hi), e)
+        cs, _ = cv2.findContours(e, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        assert np.array_equal(_bounding_rects(cs), np.array([cv2.boundingRect(c) for c in cs], np.int32))
+    rng = np.random.default_rng(0)
+    b = rng.integers(0, 40, (500, 4)).astype(np.int32)  # many duplicates
+    assert np.array_equal(_unique_rows(b), np.unique(b, axis=0))
+    assert _unique_rows(np.zeros((0, 4), np.int32)).shape == (0, 4)

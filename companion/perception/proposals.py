@@ -45,29 +45,31 @@ class ProposalGenerator:
 
     # --- one image, one scale -------------------------------------------------------------
     def _raw(self, gray: np.ndarray, extra=()) -> tuple[np.ndarray, np.ndarray]:
-        """Boxes (x, y, w, h) in ``gray``'s pixels and the dilated union edge map; ``extra``: more
-        single-channel images (same size) whose MSER regions join the boxes."""
+        """Boxes (x, y, w, h) in ``gray``'s pixels (float32, sorted, unique) and the dilated union
+        edge map; ``extra``: more single-channel images (same size) whose MSER regions join the boxes."""
         h, w = gray.shape
         self._mser.setMaxArea(max(int(h * w / 4), 60))
-        boxes = [np.asarray(self._mser.detectRegions(ch)[1], np.float32).reshape(-1, 4) for ch in (gray, *extra)]
+        boxes = [np.asarray(self._mser.detectRegions(ch)[1], np.int32).reshape(-1, 4) for ch in (gray, *extra)]
+        # the three Canny maps share one Sobel pair (what cv2.Canny(gray) computes each time: equal maps)
+        dx = cv2.Sobel(gray, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
+        dy = cv2.Sobel(gray, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
         edges_all = None
         for lo, hi in CANNY_THRESHOLDS:
-            e = cv2.Canny(gray, lo, hi)
+            e = cv2.Canny(dx, dy, lo, hi)
             edges_all = e if edges_all is None else cv2.bitwise_or(edges_all, e)
             cs, _ = cv2.findContours(e, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
             if cs:
-                boxes.append(np.array([cv2.boundingRect(c) for c in cs], np.float32).reshape(-1, 4))
+                boxes.append(_bounding_rects(cs))
         b = np.concatenate(boxes, axis=0)
         b = b[(b[:, 2] >= MIN_SIDE_PX) & (b[:, 3] >= MIN_SIDE_PX)]
-        b = np.unique(b, axis=0) if len(b) else b
         edges = cv2.dilate(edges_all, np.ones((3, 3), np.uint8))
-        return b, edges
+        return _unique_rows(b).astype(np.float32), edges
 
     @staticmethod
     def _contrast(boxes: np.ndarray, bgr_small: np.ndarray) -> np.ndarray:
         """Lab distance between the mean colour inside each box and in a ring 25 % of its size around it."""
-        lab = cv2.cvtColor(bgr_small, cv2.COLOR_BGR2LAB).astype(np.float32)
-        ii = cv2.integral(lab, sdepth=cv2.CV_64F)
+        lab = cv2.cvtColor(bgr_small, cv2.COLOR_BGR2LAB)
+        ii = cv2.integral(lab, sdepth=cv2.CV_64F)  # from uint8: the same (exact) sums as from float
         H, W = lab.shape[:2]
 
         def rect(x0, y0, x1, y1):
@@ -216,6 +218,28 @@ class ProposalGenerator:
         ``bgr``), searched at native resolution up to a long side of ``max_side_px``; ``colour``:
         MSER also on the CIE Lab a and b channels.  Unscored (the caller ranks them)."""
         return self._window_rect(bgr, rect_xyxy, max_side_px, colour, scored=False)[0]
+
+
+def _bounding_rects(contours) -> np.ndarray:
+    """(N, 4) int32 ``cv2.boundingRect`` of each contour, in one pass over all their points."""
+    n = np.fromiter((len(c) for c in contours), np.intp, len(contours))
+    pts = np.concatenate(contours).reshape(-1, 2)
+    start = np.concatenate([[0], np.cumsum(n)[:-1]])
+    lo, hi = np.minimum.reduceat(pts, start), np.maximum.reduceat(pts, start)
+    return np.concatenate([lo, hi - lo + 1], axis=1).astype(np.int32)
+
+
+def _unique_rows(b: np.ndarray) -> np.ndarray:
+    """``np.unique(b, axis=0)`` for non-negative int32 boxes below 2**15 (the same sorted rows),
+    through one int64 key per row instead of a lexicographic sort of rows."""
+    if not len(b):
+        return b.reshape(0, 4)
+    k = b.astype(np.int64)
+    if k.min() < 0 or k.max() >= 1 << 15:
+        return np.unique(b, axis=0)
+    key = np.unique(((k[:, 0] << 45) | (k[:, 1] << 30) | (k[:, 2] << 15) | k[:, 3]))
+    m = (1 << 15) - 1
+    return np.stack([key >> 45, (key >> 30) & m, (key >> 15) & m, key & m], axis=1).astype(np.int32)
 
 
 def gate(boxes: np.ndarray, prior: np.ndarray) -> np.ndarray:
