@@ -21,16 +21,16 @@ import threading
 
 import numpy as np
 
-from companion.perception.effnet_lite import FEATURE_BLOCKS, FEATURE_CHANNELS, EfficientNetLite0
+from companion.perception.effnet_lite import FEATURE_BLOCKS, EfficientNetLite0
 
 OPSET = 17
 
 
-def _conv_specs(net: EfficientNetLite0):
-    """(conv module, stride, kernel, groups, relu6 after, block index or None) in graph order, plus
-    per block whether it has a skip.  Expects BatchNorm already folded (convs have a bias)."""
+def _conv_specs(net: EfficientNetLite0, last_block: int):
+    """(name, conv module, relu6 after) in graph order, up to block ``last_block``.  Expects
+    BatchNorm already folded (convs have a bias)."""
     layers = [("stem", net._conv_stem, True)]
-    for i, b in enumerate(net._blocks[: FEATURE_BLOCKS[-1] + 1]):
+    for i, b in enumerate(net._blocks[: last_block + 1]):
         if b.has_expand:
             layers.append((f"b{i}e", b._expand_conv, True))
         layers.append((f"b{i}d", b._depthwise_conv, True))
@@ -58,9 +58,10 @@ def pad_inputs(net_layers, h: int, w: int, replicate) -> dict[str, np.ndarray]:
     return out
 
 
-def build_graph(net: EfficientNetLite0, replicate: bool):
-    """The ONNX ModelProto of ``net.feature_maps`` (see the module docstring) and the list of
-    (name, kernel, stride) of its padded convolutions (replicate graph) / [] (plain)."""
+def build_graph(net: EfficientNetLite0, replicate: bool, out_blocks=FEATURE_BLOCKS):
+    """The ONNX ModelProto of ``net.feature_maps`` (see the module docstring; ``out_blocks``: the
+    blocks whose outputs it returns, in order) and the list of (name, kernel, stride) of its padded
+    convolutions (replicate graph) / [] (plain)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -80,7 +81,7 @@ def build_graph(net: EfficientNetLite0, replicate: bool):
     cur = "x0"
     outs = []
     block_in = {}
-    for name, conv, relu in _conv_specs(net):
+    for name, conv, relu in _conv_specs(net, max(out_blocks)):
         bi = int(name[1:-1]) if name.startswith("b") else None
         if bi is not None and name.endswith(("e", "d")) and bi not in block_in:
             block_in[bi] = cur
@@ -109,12 +110,11 @@ def build_graph(net: EfficientNetLite0, replicate: bool):
             if b.skip:
                 nodes.append(helper.make_node("Add", [cur, block_in[bi]], [f"b{bi}_out"]))
                 cur = f"b{bi}_out"
-            if bi in FEATURE_BLOCKS:
-                out = f"f{FEATURE_BLOCKS.index(bi)}"
-                nodes.append(helper.make_node("Identity", [cur], [out]))
-                j = FEATURE_BLOCKS.index(bi)
-                outs.append(helper.make_tensor_value_info(out, TensorProto.FLOAT,
-                                                          ["n", FEATURE_CHANNELS[j], f"h{j}", f"w{j}"]))
+            if bi in out_blocks:
+                j = list(out_blocks).index(bi)
+                nodes.append(helper.make_node("Identity", [cur], [f"f{j}"]))
+                outs.append(helper.make_tensor_value_info(f"f{j}", TensorProto.FLOAT,
+                                                          ["n", b._project_conv.out_channels, f"h{j}", f"w{j}"]))
     graph = helper.make_graph(nodes, "efficientnet_lite0_feature_maps", inputs, outs, inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
                               producer_name="companion")
@@ -124,10 +124,12 @@ def build_graph(net: EfficientNetLite0, replicate: bool):
 
 
 class OrtBackbone:
-    """``feature_maps(batch uint8 (B, h, w, 3) BGR, replicate)`` -> four float32 (B, C, h_s, w_s)
-    arrays, on ONNX Runtime's CPU provider with ``threads`` intra-op threads."""
+    """``feature_maps(batch uint8 (B, h, w, 3) BGR, replicate)`` -> the float32 (B, C, h_s, w_s)
+    outputs of ``out_blocks`` (default: the four maps), on ONNX Runtime's CPU provider with
+    ``threads`` intra-op threads; ``with_replicate=False``: the plain graph only."""
 
-    def __init__(self, net: EfficientNetLite0, threads: int = 1):
+    def __init__(self, net: EfficientNetLite0, threads: int = 1, out_blocks=FEATURE_BLOCKS,
+                 with_replicate: bool = True):
         import onnxruntime as ort
 
         so = ort.SessionOptions()
@@ -138,8 +140,8 @@ class OrtBackbone:
         so.log_severity_level = 3
         self._sessions = {}
         self._padded = []
-        for rep in (False, True):
-            model, padded = build_graph(net, rep)
+        for rep in (False, True) if with_replicate else (False,):
+            model, padded = build_graph(net, rep, tuple(out_blocks))
             self._sessions[rep] = ort.InferenceSession(model.SerializeToString(), so,
                                                        providers=["CPUExecutionProvider"])
             if rep:

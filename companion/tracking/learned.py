@@ -63,23 +63,39 @@ class _Backbone:
             net._conv_stem.weight.data = net._conv_stem.weight.data.flip(1).contiguous()
         self.net = net.to(memory_format=torch.channels_last)
         self.torch = torch
+        self._ort = None  # the same network on ONNX Runtime (2.5-3x faster on these CPUs), when installed
+        try:
+            from companion.perception.effnet_ort import OrtBackbone
+
+            self._ort = OrtBackbone(net, threads=1, out_blocks=(BLOCK_S8, BLOCK_S16), with_replicate=False)
+        except ImportError:
+            pass
+
+    def _maps(self, windows_bgr: np.ndarray):
+        """The stride-8 and stride-16 block outputs (torch tensors), torch being the reference."""
+        torch = self.torch
+        if self._ort is not None:
+            return [torch.from_numpy(m) for m in self._ort.feature_maps(windows_bgr)]
+        F = torch.nn.functional
+        x = torch.from_numpy(np.ascontiguousarray(windows_bgr)).permute(0, 3, 1, 2)
+        x = x.float().mul_(1.0 / 127.5).sub_(1.0).contiguous(memory_format=torch.channels_last)
+        net = self.net
+        x = F.relu6(net._bn0(net._conv_stem(x)))
+        s8 = None
+        for i, b in enumerate(net._blocks):
+            x = b(x)
+            if i == BLOCK_S8:
+                s8 = x
+            if i == BLOCK_S16:
+                break
+        return [s8, x]
 
     def features(self, windows_bgr: np.ndarray) -> np.ndarray:
         """(B, S, S, 3) uint8 -> (B, 152, S/8, S/8) float32."""
         torch = self.torch
         F = torch.nn.functional
         with torch.inference_mode():
-            x = torch.from_numpy(np.ascontiguousarray(windows_bgr)).permute(0, 3, 1, 2)
-            x = x.float().mul_(1.0 / 127.5).sub_(1.0).contiguous(memory_format=torch.channels_last)
-            net = self.net
-            x = F.relu6(net._bn0(net._conv_stem(x)))
-            s8 = None
-            for i, b in enumerate(net._blocks):
-                x = b(x)
-                if i == BLOCK_S8:
-                    s8 = x
-                if i == BLOCK_S16:
-                    break
+            s8, x = self._maps(windows_bgr)
             s16 = F.interpolate(x, size=s8.shape[-2:], mode="bilinear", align_corners=False)
             out = []
             for m in (s8, s16):  # each layer to a mean cell norm of 1
