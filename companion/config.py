@@ -251,7 +251,10 @@ class ControllerConfig(_Section):
     kd_tau: NonNeg = 0.00025
     kp_psi: NonNeg = 0.095  # yaw, on e_w
     kd_psi: NonNeg = 0.0004
-    hover_thrust_01: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.5  # PX4 MPC_THR_HOVER
+    # PX4's MPC_THR_HOVER.  None (the default): read from PX4 at connect (MAVSDK's param plugin);
+    # a value pins it (a warning at connect when PX4's differs by more than 0.05).  Unpinned and
+    # unreadable: the app does not start (exit 2): a wrong hover thrust climbs or sinks in OFFBOARD.
+    hover_thrust_01: Annotated[float, Field(gt=0.0, lt=1.0)] | None = None
     thrust_min_01: Unit = 0.1
     thrust_max_01: Unit = 0.9
     tilt_max_deg: Annotated[float, Field(gt=0.0, le=60.0)] = 25.0
@@ -275,7 +278,9 @@ class ControllerConfig(_Section):
 
     @model_validator(mode="after")
     def _thrust_range(self) -> "ControllerConfig":
-        if not self.thrust_min_01 < self.hover_thrust_01 < self.thrust_max_01:
+        if not self.thrust_min_01 < self.thrust_max_01:
+            raise ValueError("need thrust_min_01 < thrust_max_01")
+        if self.hover_thrust_01 is not None and not self.thrust_min_01 < self.hover_thrust_01 < self.thrust_max_01:
             raise ValueError("need thrust_min_01 < hover_thrust_01 < thrust_max_01")
         return self
 
@@ -365,6 +370,8 @@ class SimConfig(_Section):
     camera_mount_pitch_deg: Annotated[float, Field(ge=-90.0, le=90.0)] = 0.0
     offboard_loss_timeout_s: NonNeg = 1.0  # PX4 COM_OF_LOSS_T
     offboard_loss_action: Literal["position", "altitude", "hold", "land"] = "hold"
+    # The simulated airframe's hover thrust, which its emulated PX4 reports as MPC_THR_HOVER (PX4's range)
+    hover_thrust_01: Annotated[float, Field(ge=0.1, le=0.8)] = 0.5
 
 
 class Profile(_Section):

@@ -61,6 +61,11 @@ class CommandSource(Protocol):
 
     def reset(self) -> None: ...
 
+    # Optional: the hover thrust to fly (PX4's MPC_THR_HOVER or the profile's pin), given by the
+    # flight core once the link is up; a source that uses one and lacks this method must be built
+    # with a pinned controller.hover_thrust_01.
+    # def set_hover_thrust(self, value_01: float) -> None: ...
+
 
 class AppObserver(Protocol):
     """Gets every message the app handles (recorder, live view).  Must never block: queue and return."""

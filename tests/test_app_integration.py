@@ -191,6 +191,9 @@ class StallingSource:
     def reset(self):
         self.inner.reset()
 
+    def set_hover_thrust(self, value_01):  # PX4's MPC_THR_HOVER, from the core at connect
+        self.inner.set_hover_thrust(value_01)
+
     def step(self, estimate, imu, t_s):
         if self.armed and self.stalled_at is None:
             self.stalled_at = time.monotonic()

@@ -11,7 +11,7 @@ from companion.control.standoff import StandoffRegulator
 from companion.frames import PinholeCamera, quat_from_euler_zyx, quat_to_rot
 from companion.messages import ImuSample, TargetEstimate, TrackState
 
-IND = load_profile("indoor")
+IND = load_profile("indoor").with_overrides({"controller.hover_thrust_01": 0.5})  # no PX4 to read it from
 
 
 def cam(mount_deg):

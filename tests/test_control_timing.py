@@ -12,7 +12,7 @@ from companion.control.timing import PerceptionTiming, delay_scale
 from companion.frames import PinholeCamera
 from companion.messages import ImuSample, TargetEstimate, TrackState
 
-IND = load_profile("indoor")
+IND = load_profile("indoor").with_overrides({"controller.hover_thrust_01": 0.5})  # no PX4 to read it from
 
 
 def test_delay_scale():

@@ -15,7 +15,9 @@ from companion.messages import ImuSample, TargetEstimate, TrackState
 
 # the paper's camera geometry (optical axis along body x, target on the horizon); the shipped
 # profiles' downward mount and elevation setpoint have their own tests (test_control_robust.py)
-PROFILE = load_profile("indoor").with_overrides({"camera.mount_pitch_deg": 0.0, "controller.target_elevation_deg": 0.0})
+# hover_thrust_01 pinned: unit tests of the law fly without a PX4 to read MPC_THR_HOVER from
+PROFILE = load_profile("indoor").with_overrides({"camera.mount_pitch_deg": 0.0, "controller.target_elevation_deg": 0.0,
+                                                 "controller.hover_thrust_01": 0.5})
 CAM = PinholeCamera.from_config(PROFILE.camera)
 CX, CY = CAM.cx_px, CAM.cy_px
 
@@ -106,7 +108,7 @@ finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
        st.floats(1e-4, 1.0))
 def test_limits_hold_for_any_finite_input(u, v, w, h, roll, pitch, yaw, mode, prof, dt):
     p = load_profile(prof)
-    cfg = p.controller.model_copy(update={"mode": mode})
+    cfg = p.controller.model_copy(update={"mode": mode, "hover_thrust_01": 0.5})
     c = VisualController(cfg, PinholeCamera.from_config(p.camera))
     for i in range(3):
         box = np.array([u + 3 * i, v - 2 * i, w, h])
@@ -218,7 +220,7 @@ def test_standoff_brakes_on_fast_growth():
 def test_standoff_push_is_bounded_by_the_view():
     """A fixed camera pitches with the push: a_bar never asks for a pitch that puts the box out."""
     p = load_profile("outdoor")
-    c = VisualController(p.controller, PinholeCamera.from_config(p.camera))
+    c = VisualController(p.controller.model_copy(update={"hover_thrust_01": 0.5}), PinholeCamera.from_config(p.camera))
     cmd = run(c, lambda t: est(CX, CY, t, h=15, seq=int(t * 100)), n=10)  # tiny, far box: full push
     half_fov = 0.5 * CAM.vertical_fov_rad()
     assert cmd.info["a_bar_mps2"] <= cmd.info["a_view_max_mps2"] + 1e-12

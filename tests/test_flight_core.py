@@ -16,7 +16,7 @@ from companion.config import load_profile
 from companion.io.prompt import BoxPrompt, PointPrompt, Release
 from companion.messages import AttitudeThrust, ImuSample, LinkStatus, TargetEstimate, TrackState
 
-PROF = load_profile("indoor")
+PROF = load_profile("indoor").with_overrides({"controller.hover_thrust_01": 0.5})  # no PX4 to read it from
 DT = 0.01
 
 

@@ -59,7 +59,7 @@ def test_hover_at_the_profiles_hover_thrust_holds_altitude(name):
     from companion.config import load_profile
 
     prof = load_profile(name)
-    hover = prof.controller.hover_thrust_01
+    hover = prof.sim.hover_thrust_01  # the simulated airframe's (its PX4's MPC_THR_HOVER)
     v = make({"position_ned_m": [0, 0, -1.7], "physics_dt_s": DT, "profile": prof})
     assert v.hover_thrust_01 == hover and v.mass_kg == prof.controller.mass_kg
     level = np.array([1.0, 0, 0, 0])

@@ -86,6 +86,7 @@ class FlightCore:
         self.state = S.CONNECTING
         self.last_reason = "start"
         self.engaged = False  # OFFBOARD granted and not yet handed back
+        self.hover_thrust_01: float | None = None  # what flies, set at LinkReady
         self._pre_stream = HoverHold(profile.controller, source="pre-offboard hover")
         self._level_out = HoverHold(profile.controller, source="level-out")
         self._seen_offboard = False
@@ -182,6 +183,16 @@ class FlightCore:
         c = self.counters
         if isinstance(ev, LinkReady):
             if self.state == S.CONNECTING:
+                hover = ev.hover_thrust_01 if ev.hover_thrust_01 is not None else self.profile.controller.hover_thrust_01
+                if hover is None:  # never fly on a guessed hover thrust
+                    self._transition(S.DONE, "no hover thrust: PX4's MPC_THR_HOVER not read and none pinned")
+                    self._do(Finish(self.last_reason))
+                    return
+                for src in (self._pre_stream, self._level_out, self.command_source):
+                    setter = getattr(src, "set_hover_thrust", None)
+                    if setter is not None:
+                        setter(hover)
+                self.hover_thrust_01 = float(hover)
                 self._transition(S.WAITING_FOR_TARGET, ev.reason)
         elif isinstance(ev, LinkFailed):
             self._transition(S.DONE, ev.reason)

@@ -96,6 +96,9 @@ Action = Transition | Send | EnableCommanding | DisableCommanding | StartOffboar
 @dataclass(frozen=True)
 class LinkReady:
     reason: str = "autopilot connected"
+    # What flies as the hover thrust (resolve_hover_thrust: PX4's MPC_THR_HOVER or the profile's
+    # pin); None: the profile's controller.hover_thrust_01, and without one the flight ends here.
+    hover_thrust_01: float | None = None
 
 
 @dataclass(frozen=True)

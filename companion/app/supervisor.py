@@ -109,7 +109,7 @@ class App(FlightApp):
         code = 0
         try:
             log.info("connecting to %s", self.link.url)
-            connect = asyncio.ensure_future(self.link.connect())
+            connect = asyncio.ensure_future(self._connect())
             stop_wait = asyncio.ensure_future(self._stop_event.wait())
             await asyncio.wait({connect, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
             stop_wait.cancel()
@@ -118,10 +118,12 @@ class App(FlightApp):
                 self.handle(C.LinkFailed(f"stopped while connecting ({self._stop_reason})"))
                 return 0
             try:
-                connect.result()
+                hover = connect.result()
             except LinkError as e:
                 log.error("%s", e)
                 self.handle(C.LinkFailed(f"link error: {e}"))
+                return 2
+            if hover is None:
                 return 2
             # Everything allocated so far (torch, numpy, MAVSDK, the test runner...) is permanent:
             # freezing it keeps full collections from scanning it (43-85 ms gen2 pauses measured
@@ -129,13 +131,34 @@ class App(FlightApp):
             gc.collect()
             gc.freeze()
             self._start_threads()
-            self._do(self.handle(C.LinkReady()))
+            self._do(self.handle(C.LinkReady(hover_thrust_01=hover)))
             await self._control_loop()
         finally:
             await self._shutdown()
             for sig in installed:
                 self._loop.remove_signal_handler(sig)
         return code
+
+    async def _connect(self) -> float | None:
+        """The link, then the hover thrust to fly (None: refused, a start-up error)."""
+        await self.link.connect()
+        return await self._hover_thrust()
+
+    async def _hover_thrust(self) -> float | None:
+        """PX4's MPC_THR_HOVER, or the profile's pin (resolve_hover_thrust decides); None: refused."""
+        from companion.control.hover import resolve_hover_thrust
+
+        value, why = await self.link.read_param_float("MPC_THR_HOVER")
+        choice = resolve_hover_thrust(self.profile.controller, value, why)
+        if choice.warning:
+            log.warning("%s", choice.warning)
+        if choice.value_01 is None:
+            log.error("%s", choice.error)
+            self.handle(C.LinkFailed(choice.error))
+            return None
+        log.info("hover thrust %.3f (%s)", choice.value_01,
+                 "PX4's MPC_THR_HOVER" if choice.origin == "px4" else "pinned by the profile")
+        return choice.value_01
 
     # ------------------------------------------------------------------ threads and the loop
     def _start_threads(self) -> None:

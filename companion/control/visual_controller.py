@@ -79,6 +79,11 @@ class VisualController:
         self._yaw_ned_last = 0.0
         self.reset()
 
+    def set_hover_thrust(self, value_01: float) -> None:
+        """PX4's MPC_THR_HOVER (or the profile's pin), known at connect
+        (:func:`companion.control.hover.resolve_hover_thrust`)."""
+        self.cfg = self.cfg.model_copy(update={"hover_thrust_01": float(value_01)})
+
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         self.a_theta = 0.0  # a_hat_theta, the filtered forward push (m/s^2)
@@ -147,6 +152,8 @@ class VisualController:
 
     # ------------------------------------------------------------------ the step
     def step(self, estimate: TargetEstimate | None, imu: ImuSample, t_s: float) -> AttitudeThrust:
+        if self.cfg.hover_thrust_01 is None:
+            raise RuntimeError("no hover thrust (PX4's MPC_THR_HOVER not read, none pinned)")
         try:
             return self._step(estimate, imu, t_s)
         except (ValueError, FloatingPointError, ZeroDivisionError, np.linalg.LinAlgError) as e:

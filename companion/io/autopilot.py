@@ -176,6 +176,44 @@ class AutopilotLink:
             pass
         await self.set_rates(self.cfg.telemetry_rate_hz)
 
+    async def read_param_float(self, name: str, timeout_s: float = 4.0) -> tuple[float | None, str]:
+        """PX4's float parameter ``name`` through MAVSDK's param plugin -> (value, "") or (None, why).
+
+        The plugin has only a blocking read (MAVSDK answers within its own 6 x 0.5 s retries): it
+        runs in a thread of its own, counted in flight so that :meth:`close` never destroys MAVSDK
+        under it; the loop only awaits its answer (``timeout_s``)."""
+        from mavsdk.asyncio.plugins.param import ParamAsync
+
+        if self._system is None or self._closed:
+            return None, "link closed"
+        if self._param is None:
+            self._param = ParamAsync(self._system)
+        plugin = self._param._plugin
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+
+        def read() -> None:
+            try:
+                out = (float(plugin.get_param_float(name)), "")
+            except Exception as e:  # ParamError (TIMEOUT, DOES_NOT_EXIST, ...), RuntimeError after destroy
+                out = (None, str(getattr(getattr(e, "result", None), "name", "") or e))
+            finally:
+                with self._busy:
+                    self._in_flight -= 1
+                    self._busy.notify_all()
+            try:
+                loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(out))
+            except RuntimeError:  # the loop is gone
+                pass
+
+        with self._busy:
+            self._in_flight += 1
+        threading.Thread(target=read, name="companion-param", daemon=True).start()
+        try:
+            return await asyncio.wait_for(asyncio.shield(fut), timeout_s)
+        except asyncio.TimeoutError:
+            return None, f"no answer within {timeout_s:g} s"
+
     async def set_rates(self, rate_hz: float) -> None:
         # The *_async forms: the asyncio wrappers would block executor threads inside MAVSDK for up
         # to its 2 s timeout, which a stop during connect could neither cancel nor safely outlive.

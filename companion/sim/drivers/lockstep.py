@@ -37,6 +37,7 @@ from pathlib import Path
 from companion.app import core as C
 from companion.app.watchdog import stale_reason
 from companion.clock import SimClock
+from companion.control.hover import resolve_hover_thrust
 from companion.frames import quat_to_rot
 from companion.sim.drivers.common import Observer, Prompter, Video, camera_from_profile, sim_profile, write_outputs
 from companion.sim.drivers.scene import Scene
@@ -100,7 +101,7 @@ class LockstepFlight:
                                 "yaw_rad": world.drone_start_yaw_rad, "profile": prof})
         params = ParamTable({"COM_OF_LOSS_T": s.offboard_loss_timeout_s,
                              "COM_OBL_RC_ACT": OFFBOARD_LOSS_ACTIONS[s.offboard_loss_action],
-                             "MPC_THR_HOVER": prof.controller.hover_thrust_01})
+                             "MPC_THR_HOVER": prof.sim.hover_thrust_01})
         self.px4 = Px4Emulator(vehicle, params=params, start_mode="POSCTL", start_armed=True,
                                noise=SensorNoise(s.gyro_noise_radps, s.accel_noise_mps2, s.attitude_noise_rad),
                                seed=self.seed, log=self.px4_log)
@@ -243,7 +244,13 @@ class LockstepFlight:
                   + f", flight {self.duration_s:g} s after OFFBOARD")
         self.px4_log({"kind": "start", "t_s": 0.0, "mode": px4.mode, "armed": px4.armed})
         link.publish(px4.measure(0.0))
-        app.apply(app.core.event(0.0, C.LinkReady("autopilot connected (lockstep PX4 emulation)")))
+        # the hover thrust as the real-time app gets it: the emulated PX4's MPC_THR_HOVER, unless pinned
+        hover = resolve_hover_thrust(self.prof.controller, *link.read_param_float("MPC_THR_HOVER"))
+        if hover.warning:
+            print(f"companion sim: {hover.warning}", file=sys.stderr, flush=True)
+        if hover.value_01 is None:
+            raise RuntimeError(hover.error)
+        app.apply(app.core.event(0.0, C.LinkReady("autopilot connected (lockstep PX4 emulation)", hover.value_01)))
         t_ns, k_cam, next_ctrl, next_tel = 0, 0, self.ctrl_ns, self.tel_ns
         next_progress = 1.0
         dt = self.dt_ns / NS

@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mavlink", default="udpout:127.0.0.1:14540", help="pymavlink URL: udpout:HOST:PORT (to a MAVSDK udpin) or udpin:HOST:PORT")
     p.add_argument("--control-port", type=int, default=0)
     p.add_argument("--log", default=None, help="JSON-lines log of setpoints, modes and commands")
-    p.add_argument("--profile", default=None, help="take sim.* (noise, physics dt, offboard loss) and controller mass / hover thrust from this profile")
+    p.add_argument("--profile", default=None, help="take sim.* (noise, physics dt, offboard loss, the airframe's hover thrust = MPC_THR_HOVER) and controller.mass_kg from this profile")
     p.add_argument("--offboard-loss-timeout", type=float, default=None, help="COM_OF_LOSS_T, s (default 1.0 or the profile's)")
     p.add_argument("--offboard-loss-action", choices=sorted(FAILSAFE_MODES), default=None)
     p.add_argument("--start-mode", default="POSCTL", choices=sorted(MODES))
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"mock_px4: --rate {k}: known streams {sorted(DEFAULT_RATES_HZ)}")
         opt.rates_hz[k.upper()] = float(v)
     vopts = {"mass_kg": profile.controller.mass_kg if profile else 1.3,
-             "hover_thrust_01": profile.controller.hover_thrust_01 if profile else 0.5,
+             "hover_thrust_01": profile.sim.hover_thrust_01 if profile else 0.5,
              "position_ned_m": [0.0, 0.0, 0.0 if args.on_ground else -abs(args.altitude)],
              "yaw_rad": 0.0, "physics_dt_s": opt.physics_dt_s, "profile": profile, "t_s": time.monotonic()}
     vopts.update(_kv(args.vehicle_opt))

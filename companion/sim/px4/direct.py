@@ -49,6 +49,11 @@ class DirectLink:
     async def connect(self) -> None:  # the interface of AutopilotLink; nothing to wait for
         return None
 
+    def read_param_float(self, name: str) -> tuple[float | None, str]:
+        """The emulation's parameter (what the MAVLink peer serves to MAVSDK's param plugin)."""
+        v = self.px4.params.get(name)
+        return (None, "DOES_NOT_EXIST") if v is None else (float(v), "")
+
     @property
     def connected(self) -> bool:
         return not self._closed

@@ -12,7 +12,12 @@ module is the transport, on the host's ``time.monotonic()``:
   what MAVSDK's ``set_rate_*`` sends) is honoured up to ``1 / physics_dt``;
 * COMMAND_LONG / COMMAND_INT: 400 arm/disarm, 176 set mode, 21 land, 20 return to launch, 511; 512 answers the messages it
   streams, every other command gets MAV_RESULT_UNSUPPORTED; every command is ACKed;
-  SET_ATTITUDE_TARGET and SET_MODE go to the emulation.
+  SET_ATTITUDE_TARGET and SET_MODE go to the emulation;
+* the parameter protocol as PX4 serves it (MAVSDK's param plugin speaks the non-extended one):
+  PARAM_REQUEST_READ by name (index -1) or index, PARAM_REQUEST_LIST (every parameter, in
+  :class:`~companion.sim.px4.params.ParamTable` order), PARAM_SET (clamped, echoed) -> PARAM_VALUE
+  with ``param_count`` / ``param_index``; REAL32 values as floats, INT32 ones byte-wise in the float
+  field (PX4's MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE); an unknown name gets no answer.
 
 Log (``--log FILE``, JSON lines, ``t_s`` = ``time.monotonic()``, shared by processes on a host):
 ``{"kind": "setpoint", "t_s", "q": [w,x,y,z], "thrust", "type_mask", "mode"}``,
@@ -28,7 +33,9 @@ Requests (each answered with a JSON object, ``{"ok": true, ...}`` or ``{"ok": fa
 ``{"cmd": "link", "on": false}`` (drop everything both ways: a dead radio),
 ``{"cmd": "pilot_mode", "mode": "POSCTL"}`` (the pilot flips the mode switch),
 ``{"cmd": "refuse_offboard", "on": true}``, ``{"cmd": "offboard_loss", "timeout_s", "action"}``,
-``{"cmd": "quit"}``.
+``{"cmd": "param", "name": "MPC_THR_HOVER", "value": 0.6}`` (PX4's parameter, as if set on the
+ground station; the emulation reads it at once), ``{"cmd": "params", "on": false}`` (stop answering
+the parameter protocol), ``{"cmd": "quit"}``.
 
 Plug-ins (so the simulator adds physics and a camera WITHOUT editing this file): the vehicle
 (any :class:`~companion.sim.vehicle.Vehicle`) and hooks ``hook(t_s, state: VehicleState, mode)``
@@ -42,6 +49,7 @@ import json
 import os
 import select
 import socket
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -52,7 +60,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from companion.frames import euler_zyx_from_quat  # noqa: E402
 from companion.sim.px4.emulator import MODES, UNSUPPORTED, Px4Emulator, SensorNoise, mode_from_custom  # noqa: E402
-from companion.sim.px4.params import OFFBOARD_LOSS_ACTIONS, ParamTable  # noqa: E402
+from companion.sim.px4.params import OFFBOARD_LOSS_ACTIONS, SPECS, ParamTable  # noqa: E402
 from companion.sim.vehicle import Vehicle  # noqa: E402
 
 mavlink = mavutil.mavlink
@@ -65,6 +73,7 @@ MSG_IDS = {
     "LOCAL_POSITION_NED": mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
     "EXTENDED_SYS_STATE": mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
 }
+PARAM_TYPES = {"REAL32": mavlink.MAV_PARAM_TYPE_REAL32, "INT32": mavlink.MAV_PARAM_TYPE_INT32}
 DEFAULT_RATES_HZ = {"HEARTBEAT": 1.0, "ATTITUDE": 100.0, "ATTITUDE_QUATERNION": 50.0, "HIGHRES_IMU": 50.0,
                     "LOCAL_POSITION_NED": 30.0, "EXTENDED_SYS_STATE": 5.0}
 
@@ -101,6 +110,7 @@ class MockPx4:
         self.px4.hooks.extend(hooks)
         self.heartbeat_on = True
         self.link_on = True
+        self.params_on = True
         self.dropped_while_link_off = 0
         self._running = threading.Event()
         self._intervals = {MSG_IDS[k]: 1.0 / v for k, v in opt.rates_hz.items() if v > 0}
@@ -230,6 +240,49 @@ class MockPx4:
                 self._handle_command(msg, t)
             elif typ == "SET_MODE":
                 self.px4.request_mode(mode_from_custom(int(msg.custom_mode)), t)
+            elif typ in ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET") and self._for_us(msg):
+                self._handle_param(msg, typ, t)
+
+    # ------------------------------------------------------------------ parameters
+    @staticmethod
+    def _for_us(msg) -> bool:
+        return int(msg.target_system) in (0, 1) and int(msg.target_component) in (0, 1)
+
+    def _handle_param(self, msg, typ: str, t: float) -> None:
+        table = self.px4.params
+        rec = {"kind": "param", "t_s": t, "request": typ}
+        names = table.names()
+        if typ == "PARAM_REQUEST_LIST":
+            todo = names
+        else:
+            pid = msg.param_id
+            name = (pid.decode("ascii", "replace") if isinstance(pid, bytes) else str(pid)).rstrip("\0")
+            if typ == "PARAM_REQUEST_READ" and int(msg.param_index) >= 0:
+                idx = int(msg.param_index)
+                name = names[idx] if idx < len(names) else ""
+            rec["name"] = name
+            todo = [name] if name in names else []
+            if todo and typ == "PARAM_SET" and self.params_on:
+                kind = PARAM_TYPES[SPECS[name].type]
+                wire = float(msg.param_value)
+                rec["value"] = table.set(name, self._decode(wire, kind) if int(msg.param_type) == kind else wire)
+        rec["answered"] = bool(todo) and self.params_on
+        self.log(rec)
+        if rec["answered"]:
+            for name in todo:
+                self._send_param(name, names.index(name), len(names))
+
+    def _send_param(self, name: str, index: int, count: int) -> None:
+        kind = PARAM_TYPES[SPECS[name].type]
+        v = self.px4.params[name]
+        wire = struct.unpack("<f", struct.pack("<i", int(v)))[0] if kind == mavlink.MAV_PARAM_TYPE_INT32 else float(v)
+        self.conn.mav.param_value_send(name.encode("ascii"), wire, kind, count, index)
+
+    @staticmethod
+    def _decode(wire: float, kind: int) -> float:
+        if kind == mavlink.MAV_PARAM_TYPE_INT32:
+            return float(struct.unpack("<i", struct.pack("<f", wire))[0])
+        return wire
 
     def _handle_control(self, t: float) -> None:
         while True:
@@ -272,6 +325,13 @@ class MockPx4:
                 px4.params.set("COM_OF_LOSS_T", float(req["timeout_s"]))
             if action is not None:
                 px4.params.set("COM_OBL_RC_ACT", OFFBOARD_LOSS_ACTIONS[action])
+        elif cmd == "param":
+            name = str(req.get("name", ""))
+            if name not in px4.params.names():
+                return {"ok": False, "error": f"unknown parameter {name!r}; known: {px4.params.names()}"}
+            return {"ok": True, "value": px4.params.set(name, float(req["value"]))}
+        elif cmd == "params":
+            self.params_on = bool(req.get("on", True))
         elif cmd == "quit":
             self.stop()
         else:

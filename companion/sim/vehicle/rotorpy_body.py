@@ -232,6 +232,6 @@ def make(options: dict | None = None, **kwargs) -> RotorpyVehicle:
     profile = opts.get("profile")
     cfg: dict = {}
     if profile is not None:
-        cfg.update(mass_kg=profile.controller.mass_kg, hover_thrust_01=profile.controller.hover_thrust_01)
+        cfg.update(mass_kg=profile.controller.mass_kg, hover_thrust_01=profile.sim.hover_thrust_01)
     cfg.update({k: v for k, v in opts.items() if k in _OPTION_KEYS})
     return RotorpyVehicle(**cfg)
