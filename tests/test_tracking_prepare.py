@@ -1,4 +1,4 @@
-"""Tracker.prepare: the pixel layers' work started while the detector runs (as the app's perception
+"""Tracker.prepare: the template layer's work started while the detector runs (as the app's perception
 stage does) gives exactly the estimates of the plain sequential update."""
 
 from __future__ import annotations

@@ -44,7 +44,7 @@ class PerceptionStage:
         self._prep_pool = None  # one thread: the tracker's pixel work while the detector runs
 
     def _prepare(self, frame: Frame):
-        """Start ``tracker.prepare(image, t_s)`` (its pixel layers' work, which does not need the
+        """Start ``tracker.prepare(image, t_s)`` (its template layer's work, which does not need the
         detections) in a helper thread, so it overlaps ``perception.process`` on the same frame;
         -> the future, or None when the tracker has no such step."""
         prep = getattr(self.app.tracker, "prepare", None)

@@ -109,8 +109,8 @@ def _sequence(n: int = 60):
 
 def _tracking_loop(prof, perc, seconds: float) -> dict:
     """The app's per-frame tracking path (``app/perception_worker.py``): ``tracker.mask_box()`` ->
-    ``perception.process(frame, mask)`` with ``tracker.prepare(image, t_s)`` (the pixel layers'
-    work) in a helper thread meanwhile -> ``tracker.update(detections, image_bgr=frame)``, over a real
+    ``perception.process(frame, mask)`` with ``tracker.prepare(image, t_s)`` (the template
+    layer's work) in a helper thread meanwhile -> ``tracker.update(detections, image_bgr=frame)``, over a real
     sequence (restarted from its first annotated box at each pass), timed per frame and per stage
     (ms, medians)."""
     from concurrent.futures import ThreadPoolExecutor
@@ -181,8 +181,8 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
             "stages_median_ms": {"all_frames": stages(rows), "full_search_frames": stages(full),
                                  "gate_region_frames": stages(region)},
             "note": "stages overlap: proposals run in the detector's worker thread while its backbone passes "
-                    "run, tracker_prepare (the pixel layers) in a helper thread meanwhile; tracker_update "
-                    "(association) follows. *_ms: wall; *_cpu_ms: the stage's thread CPU (its work, "
+                    "run, tracker_prepare (the template layer) in a helper thread meanwhile; tracker_update (the "
+                    "learned layer, association) follows. *_ms: wall; *_cpu_ms: the stage's thread CPU (its work, "
                     "whatever the load); frame_cpu_ms: the process's CPU per frame, all threads"}
 
 

@@ -282,8 +282,8 @@ class Tracker(Choice, PixelPhase):
                     self._hook("update", est, detections=detections, img=image_bgr is not None)
                     return est
                 snap = self._snapshot(t, image_bgr)
-            # Phase 2, unlocked: the pixel layers (companion/tracking/pixels.py; done already when
-            # prepare() ran on this image while the detector did)
+            # Phase 2, unlocked: the pixel layers (companion/tracking/pixels.py; the template's part
+            # done already when prepare() ran on this image while the detector did)
             image_bgr, tmpl_box, tmpl_conf, dcf_res, snap = self._pixel_phase(image_bgr, snap)
             gen, use_tmpl = snap.gen, snap.use_tmpl
             with self._lock:  # phase 3: association + EKF update, atomic
