@@ -3,6 +3,7 @@
 
     python tools/bench_ab.py --tree A=/work/main --tree B=. [--rounds 20] [--chunk 15] [--json FILE]
     python tools/bench_ab.py --tree plain=. --tree 'malloc=.:MALLOC_MMAP_MAX_=0'   # same tree, env added
+    python tools/bench_ab.py --tree A=/work/main --tree 'B=.:BENCH_AB_SET=tracker.lambda_dcf=0'  # a profile override
 
 One worker process per tree (its own ``PYTHONPATH``, so each imports its own ``companion``), each
 running the product's tracking path as the app does on every frame -- ``tracker.mask_box()``,
@@ -40,6 +41,9 @@ def _worker() -> int:
     from companion.config import load_profile
 
     prof = load_profile(os.environ.get("BENCH_AB_PROFILE", "indoor"))
+    sets = [kv.partition("=") for kv in filter(None, os.environ.get("BENCH_AB_SET", "").split(";"))]
+    if sets:  # profile overrides for this tree: --tree 'NAME=PATH:BENCH_AB_SET=tracker.lambda_dcf=0'
+        prof = prof.with_overrides({k: json.loads(v) for k, _, v in sets})
     applied = None
     try:
         from companion.runtime import configure_runtime

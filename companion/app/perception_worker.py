@@ -50,9 +50,12 @@ class PerceptionStage:
         prep = getattr(self.app.tracker, "prepare", None)
         if prep is None or frame is None:
             return None
-        if self._prep_pool is None:
-            self._prep_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracker-pixels")
-        return self._prep_pool.submit(prep, frame.image_bgr, frame.t_s)
+        try:
+            if self._prep_pool is None:
+                self._prep_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracker-pixels")
+            return self._prep_pool.submit(prep, frame.image_bgr, frame.t_s)
+        except RuntimeError:  # the interpreter is shutting down: update() does the work itself
+            return None
 
     def capture(self, frame: Frame):
         """Take ``frame`` as the newest; -> the box to mask in its re-feed (None: no target)."""

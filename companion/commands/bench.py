@@ -149,9 +149,9 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
         fut = pool.submit(prepare, frame.image_bgr, frame.t_s) if mask is not None else None
         d = perc.process(frame, mask)
         t_prep, c_prep = fut.result() if fut is not None else (0.0, 0.0)
-        t1 = time.perf_counter()
+        t1, u1 = time.perf_counter(), time.thread_time()
         est = trk.update(d, image_bgr=frame.image_bgr)
-        t2, c2 = time.perf_counter(), time.process_time()
+        t2, c2, u2 = time.perf_counter(), time.process_time(), time.thread_time()
         i += 1
         if n_warm > 0:
             n_warm -= 1
@@ -159,7 +159,8 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
                 t_end = time.perf_counter() + seconds
             continue
         rows.append({**perc.last_stages, "tracker_prepare_s": t_prep, "tracker_prepare_cpu_s": c_prep,
-                     "process_and_prepare_s": t1 - t0, "tracker_update_s": t2 - t1, "frame_s": t2 - t0,
+                     "process_and_prepare_s": t1 - t0, "tracker_update_s": t2 - t1,
+                     "tracker_update_cpu_s": u2 - u1, "frame_s": t2 - t0,
                      "frame_cpu_s": c2 - c0,
                      "tracking": float(est.state.value == "tracking")})
         if len(rows) >= 3000:
