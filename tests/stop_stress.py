@@ -11,8 +11,9 @@ says it received it (its ``exit ...: received at monotonic T`` line: CLOCK_MONOT
 for every process of a host), so the 2 s limit is checked on the app's own time, not on how long a
 loaded host took to schedule it.
 
-``python tests/stop_stress.py [--runs N] [--slots K] [--seed S]`` runs it outside pytest (against
-whatever tree ``PYTHONPATH`` selects) and prints the table.
+``python tests/stop_stress.py [--runs N] [--slots K] [--seed S]`` runs it outside pytest and prints
+the table; ``STOP_STRESS_TREE=DIR PYTHONPATH=DIR`` runs the apps of another checkout (``-m``
+imports from the working directory first).
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ from px4mock import REPO, MockPx4Process, _raise_priority, free_udp_port  # noqa
 ENGAGED = {"OFFBOARD_TRACKING", "COASTING", "LOST"}
 TRANSITION = re.compile(r"companion\.app: (\w+) -> (\w+): ")
 RECEIVED = re.compile(r"exit -?\d+: ([0-9.]+) s after SIG\w+ \(received at monotonic ([0-9.]+)\)")
+STOPPED = re.compile(r"companion\.app: stopped ([0-9.]+) s after the request")
+RECORD_EVERY = 0  # --record every N-th run of a slot (0: never; see Slot.run_one)
 WAIT_S = 30.0  # for a state to be reached (a loaded host starts torch in 10+ s)
 
 
@@ -85,6 +88,10 @@ class RunResult:
     t_received: float | None = None  # the app's own record of when its handler ran
     app_exit_s: float | None = None  # the app's own "received -> exiting now" (its last log line)
     second_signal: bool = False  # a second one while stopping (an operator's second Ctrl-C, say)
+    state_at_stop: str = "?"  # the app's own last state when its stop began (its log)
+    app_stopped_s: float | None = None  # the app's "stopped X s after the request" (before the operator's teardown)
+    operator: bool = False  # live view / JSON API on
+    recording: bool = False  # --record
     hold_after_signal: bool = False
     link_alive: bool = True
     stderr: str = ""
@@ -105,7 +112,7 @@ def write_profiles(tmp: Path) -> dict[str, Path]:
     # processes side by side on two cores).
     base = ['extends = "%s"' % (REPO / "profiles" / "indoor.toml"), 'name = "stop-stress"',
             "[link]", "telemetry_stale_s = 0.6", "telemetry_rate_hz = 50.0", "[controller]", "rate_hz = 50.0",
-            "[sim]", "physics_dt_s = 0.02",
+            "[sim]", "physics_dt_s = 0.02", "[prompt]", "port = 0",  # the live view on any free port
             "[safety]", "pre_offboard_stream_s = 1.2", "command_max_age_s = 0.5"]
     out = {"plain": tmp / "plain.toml", "done": tmp / "done.toml", "camera": tmp / "camera.toml"}
     out["plain"].write_text("\n".join(base) + "\n")
@@ -202,7 +209,7 @@ class Slot:
         if self.mock.control(cmd="state")["mode"] != "POSCTL":
             self.mock.control(cmd="pilot_mode", mode="POSCTL")
 
-    def run_one(self, name: str, sig: signal.Signals, rng: random.Random) -> RunResult:
+    def run_one(self, name: str, sig: signal.Signals, rng: random.Random, k: int = 0) -> RunResult:
         sc = SCENARIOS[name]
         res = RunResult(self.index, name, sig.name)
         self.reset_mock()
@@ -210,14 +217,24 @@ class Slot:
             self.mock.control(cmd="link", on=False)
             res.link_alive = False
         prof = self.profiles["camera" if sc.camera else "done" if sc.done_profile else "plain"]
-        cmd = [sys.executable, "-m", "companion", "run", "--profile", str(prof), "--no-operator",
+        cmd = [sys.executable, "-m", "companion", "run", "--profile", str(prof),
                "--connect", f"udpin://127.0.0.1:{self.port}",
                "--camera", str(self.camera_dir) if sc.camera else "none"]
+        # as shipped (live view + JSON API) every other run: its teardown is part of the stop too.
+        # Recordings (RECORD_EVERY) are off: the recorder's writer thread runs at nice +10 and its
+        # close took 0.3-2.5 s of the 2 s at load 12 (the app itself stopped in < 0.1 s) -- an open
+        # finding for the recorder, not measured here until it is fixed.
+        res.operator = k % 2 == 0
+        res.recording = RECORD_EVERY > 0 and k % RECORD_EVERY == 0
+        if not res.operator:
+            cmd.append("--no-operator")
+        if res.recording:
+            cmd += ["--record", str(self.tmp / f"rec-{self.index}-{k}")]
         if sc.prompt:
             cmd += ["--prompt", "%d,%d" % self.prompt_px if sc.camera else "100,100"]
         # The unit runs the app at Nice=-10 (px4mock.deployed_priority); so do we where permitted.
         res.t_start = time.monotonic()
-        proc = subprocess.Popen(cmd, cwd=REPO, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        proc = subprocess.Popen(cmd, cwd=self.env.get("STOP_STRESS_TREE", str(REPO)), env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 text=True, preexec_fn=_raise_priority)
         log = AppLog(proc)
         try:
@@ -228,7 +245,7 @@ class Slot:
                         res.link_alive = False
                 else:
                     res.notes.append(f"never reached {sc.act_on}")
-            if not log.wait_for(sc.trigger, WAIT_S):
+            if not log.wait_for(sc.trigger, WAIT_S * (2 if sc.camera else 1)):
                 res.notes.append(f"never reached {sc.trigger} (last: {log.last_line()})")
             time.sleep(rng.uniform(0.0, sc.delay_s))
             res.state = log.last_state()
@@ -261,24 +278,34 @@ class Slot:
                 proc.wait()
             res.stderr = log.text()
             proc.stderr.close()
+        before_stop = res.stderr.split("companion.app: stopping:", 1)[0]
+        changes = TRANSITION.findall(before_stop)
+        res.state_at_stop = changes[-1][1] if changes else "CONNECTING"
+        m = STOPPED.search(res.stderr)
+        res.app_stopped_s = float(m.group(1)) if m else None
         m = RECEIVED.search(res.stderr)
         if m:
             res.app_exit_s, res.t_received = float(m.group(1)), float(m.group(2))
+        elif res.signalled and re.search(r"companion\.app: stopping: (?!SIG)", res.stderr):
+            # it was already on its way out by itself (DONE): the signal met a process that had
+            # stopped listening, or none at all
+            res.signalled = False
+            res.notes.append("ended by itself as the signal came")
         res.hold_after_signal = any(r["t_s"] >= res.t_sent for r in self.mock.mode_requests("HOLD"))
         return res
 
     def run(self, names: list[str], rng: random.Random) -> None:
         for i, name in enumerate(names):  # SIGTERM and SIGINT in turn
             sig = signal.SIGTERM if (i + self.index) % 2 == 0 else signal.SIGINT
-            self.results.append(self.run_one(name, sig, rng))
+            self.results.append(self.run_one(name, sig, rng, i))
 
     def close(self) -> None:
         self.mock.stop()
 
 
 def plan(n_runs: int, slots: int, perception_runs: int, rng: random.Random) -> list[list[str]]:
-    """Every slot: its perception runs first (torch start-up is the slow part), then the cheap
-    scenarios in turn, each slot starting at a different one."""
+    """Every slot: the cheap scenarios in turn (each slot starting at a different one, shuffled),
+    its perception runs among them at staggered places."""
     per = [[] for _ in range(slots)]
     for i in range(perception_runs):
         per[i % slots].append("perception")
@@ -289,11 +316,14 @@ def plan(n_runs: int, slots: int, perception_runs: int, rng: random.Random) -> l
                 break
             per[s].append(CHEAP_ORDER[(k + s) % len(CHEAP_ORDER)])
         k += 1
-    for p in per:
-        head = [x for x in p if x == "perception"]
-        tail = [x for x in p if x != "perception"]
-        rng.shuffle(tail)
-        p[:] = head + tail
+    for s, p in enumerate(per):
+        n_torch = p.count("perception")
+        cheap = [x for x in p if x != "perception"]
+        rng.shuffle(cheap)
+        # torch start-ups are the heavy part (10-30 s on a loaded host): one slot at a time
+        for k in range(n_torch):
+            cheap.insert(min(len(cheap), 1 + 3 * s + 3 * slots * k), "perception")
+        p[:] = cheap
     return per
 
 
@@ -357,13 +387,16 @@ if __name__ == "__main__":
     ap.add_argument("--slots", type=int, default=4)
     ap.add_argument("--perception-runs", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenarios", default=",".join(CHEAP_ORDER), help="the cheap scenarios to cycle through")
     a = ap.parse_args()
+    CHEAP_ORDER[:] = a.scenarios.split(",")
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory() as d:
         out = run_stress(Path(d), a.runs, a.slots, a.perception_runs, a.seed)
     for r in out:
         bad = r.rc != 0 or "terminate called" in r.stderr or (r.app_exit_s or 0) > 1.5 or bool(r.notes)
         print(f"{r.slot} {r.scenario:11s} {r.sig:7s} {r.state:20s} rc={r.rc} run={r.t_gone - r.t_start:.1f}s "
+              f"op={int(r.operator)} rec={int(r.recording)} app={r.app_stopped_s} own={r.app_exit_s} "
               f"hold={r.hold_after_signal} "
               f"recv->gone={r.exit_after_received_s if r.exit_after_received_s is None else round(r.exit_after_received_s, 3)} "
               f"sent->gone={r.exit_after_sent_s:.3f} {' '.join(r.notes)}{' <-- BAD' if bad else ''}")

@@ -11,7 +11,7 @@ import pytest
 
 from stop_stress import ENGAGED, run_stress, summary
 
-RUNS, SLOTS, PERCEPTION_RUNS = 52, 4, 4
+RUNS, SLOTS, PERCEPTION_RUNS = 56, 4, 4  # "done" runs may end by themselves before their signal
 
 
 @pytest.mark.slow
@@ -33,9 +33,12 @@ def test_sigterm_and_sigint_at_random_instants_always_exit_0_within_2s(tmp_path)
         # a load of 10+ on two cores) is reported, not asserted.
         assert r.app_exit_s is not None, where
         assert r.app_exit_s <= 2.0, f"exit {r.app_exit_s:.2f} s after the signal: {where}"
-        if r.state in ENGAGED and r.link_alive:
+        if r.state_at_stop in ENGAGED and r.link_alive:  # flying OFFBOARD when its stop began
             assert r.hold_after_signal, f"no HOLD requested: {where}"
     states = {r.state for r in signalled}
     for want in ("starting", "connecting", "WAITING_FOR_TARGET", "ARMED_STREAMING", "OFFBOARD_TRACKING"):
         assert want in states, f"no signal landed in {want}: {sorted(states)}"
     assert any(not r.link_alive for r in signalled if r.state != "connecting"), "no signal on a dead link"
+    # and with torch at work in the perception worker (where the aborts came from)
+    assert any(r.scenario == "perception" and r.state in ENGAGED for r in signalled), \
+        [(r.state, r.notes) for r in results if r.scenario == "perception"]
