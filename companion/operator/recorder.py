@@ -2,7 +2,7 @@
 Foxglove, PlotJuggler and `companion replay`.
 
 :class:`Recorder` is an :class:`~companion.protocols.AppObserver`.  Its ``on_*`` methods put a
-reference to the (frozen) message on a bounded queue and return; a writer thread (at nice +10, so
+reference to the (frozen) message on a bounded queue and return; a writer thread (at nice +5, so
 the control loop runs first on a busy CPU) serialises, encodes images (once: the JPEG / PNG file
 is the CompressedImage's data) and writes.  Nothing on the app's loop waits for the disk.
 
@@ -291,7 +291,10 @@ class Recorder:
             self._emit(kind, ev.get("t_s"), fl.dumps(ev))
 
     def _run(self) -> None:
-        lower_thread_priority()
+        # nice +5, not the live view's +10: the writer needs ~15 % of a core at 30 frames/s (JPEG, zstd),
+        # and at +10 its CFS share beside one busy nice-0 thread is ~10 %, so on a saturated computer it
+        # would fall behind for good and a kill would lose seconds; +5 gets ~25 %.
+        lower_thread_priority(5)
         limit = int(self.cfg.rotate_mb * 1024 * 1024)
         interval = self.cfg.fsync_interval_s
         stop = False
