@@ -23,17 +23,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from companion.sim.campaign import parse_seeds  # noqa: E402
+
 FIELDS = ("target_in_view_fraction", "tracked_fraction", "mean_iou", "distance_m_final", "distance_m_min",
           "collided", "offboard_time_fraction", "perception_rate_hz", "perception_latency_s", "real_time_factor",
           "simulated_s_per_cpu_s")
-
-
-def _seeds(spec: str) -> list[int]:
-    out: list[int] = []
-    for part in spec.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b) + 1)) if b else [int(a)]
-    return out
 
 
 def _table(rows: list[dict]) -> str:
@@ -81,7 +75,7 @@ def main(argv=None) -> int:
         done = {(r["scenario"], r["clock"], r["seed"]) for r in rows}
         for clock in a.clocks.split(","):
             for sc in a.scenarios.split(","):
-                for seed in _seeds(a.seeds):
+                for seed in parse_seeds(a.seeds):
                     if (sc, clock, seed) in done:
                         continue
                     d = out / clock / f"{sc}-s{seed}"

@@ -22,18 +22,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from companion.commands.sim import parse_sets  # noqa: E402
+from companion.sim.campaign import parse_seeds  # noqa: E402
 from companion.sim.drivers.fly import fly  # noqa: E402
 
 KEYS = ("target_in_view_fraction", "tracked_fraction", "mean_iou", "distance_m_min", "distance_m_final",
         "speed_mps_max", "image_error_px_median", "collided")
-
-
-def _seeds(spec: str) -> list[int]:
-    out: list[int] = []
-    for part in spec.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b) + 1)) if b else [int(a)]
-    return out
 
 
 def _grid(sweeps: list[str]) -> list[dict]:
@@ -62,7 +55,7 @@ def main(argv=None) -> int:
     rows = []
     for setting in _grid(a.sweep):
         reps = []
-        for seed in _seeds(a.seeds):
+        for seed in parse_seeds(a.seeds):
             tag = "_".join(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in setting.items()) or "base"
             rep = fly(a.profile, a.scenario, seed, perception=a.perception, duration_s=a.duration, video=False,
                       width=a.width, height=a.height, overrides={**fixed, **setting},
