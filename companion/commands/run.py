@@ -4,7 +4,8 @@ Exit codes: 0 after a clean stop (SIGTERM / SIGINT / done), 2 when it cannot sta
 camera, weights, prompt, no autopilot) with a one-line reason on stderr, never a traceback.
 
 A stop (SIGTERM / SIGINT) is clean in every phase and ends the process within 2 s: during the
-start-up (profile, camera, torch, weights) it abandons the start; once the app exists it becomes
+start-up (profile, camera, torch, weights) it abandons the start (the process ends, exit 0: nothing is
+connected or armed yet); once the app exists it becomes
 :meth:`companion.app.App.request_stop` (hand back, join our threads, destroy MAVSDK); a second
 signal while stopping changes nothing.  The handler is installed once for the whole life of the
 process (``loop.add_signal_handler``'s removal would restore the default action, which kills the
@@ -60,11 +61,6 @@ def open_camera_source(source: str, cfg):
         raise StartupError(f"camera {s!r}: {e}") from None
 
 
-class _StopDuringStartUp(BaseException):
-    """Raised by the signal handler before the app exists (a BaseException: no ``except Exception``
-    on the way swallows it)."""
-
-
 class StopSignals:
     """SIGTERM / SIGINT for ``companion run``.  The handler only records and forwards (no logging,
     no I/O: it may interrupt the main thread anywhere, even inside a write to stderr)."""
@@ -106,9 +102,24 @@ class StopSignals:
         if self.t_s is None:
             self.name, self.t_s = signal.Signals(signum).name, time.monotonic()
         if self.phase == "starting":
-            raise _StopDuringStartUp(self.name)
+            self._end_start_up()
         if self.phase == "flying" and self.app is not None:
             self.app.request_stop(self.name, t_s=self.t_s)
+
+    def _end_start_up(self) -> None:
+        """A stop before the app exists: nothing is connected, armed or recording yet (the camera,
+        if open, is a file descriptor the kernel closes), so the start-up is abandoned by ending
+        the process here, exit 0.  One line straight to fd 2 (the handler may have interrupted a
+        write on ``sys.stderr``; ``logging``'s lock may be held by the code it interrupted)."""
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        msg = (f"{stamp} INFO companion.run: {self.name} during start-up: not starting\n"
+               f"{stamp} INFO companion.run: exit 0: {time.monotonic() - self.t_s:.3f} s after {self.name}"
+               f" (received at monotonic {self.t_s:.6f})\n")
+        try:
+            os.write(2, msg.encode())
+        except OSError:
+            pass
+        os._exit(0)
 
 
 def end_process(code: int, stop: StopSignals) -> None:
@@ -145,11 +156,7 @@ def run(args: argparse.Namespace) -> int:
     stop = StopSignals()
     stop.install()
     log.info("starting (pid %d)", os.getpid())
-    try:
-        code = _start_and_fly(args, stop)
-    except _StopDuringStartUp:
-        log.info("%s during start-up: not starting", stop.name)
-        code = 0
+    code = _start_and_fly(args, stop)
     stop.phase = "stopping"
     end_process(code, stop)
     return code  # not reached
@@ -175,10 +182,6 @@ def _start_and_fly(args: argparse.Namespace, stop: StopSignals) -> int:
     except StartupError as e:
         print(f"companion run: {e}", file=sys.stderr)
         return 2
-    except _StopDuringStartUp:
-        if camera is not None:
-            camera.close()
-        raise
     stop.app, stop.phase = app, "flying"
     if stop.t_s is not None:  # a signal between build_app's return and the line above
         app.request_stop(stop.name, t_s=stop.t_s)
