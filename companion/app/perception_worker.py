@@ -134,10 +134,14 @@ class PerceptionStage:
             self.deliver(frame, dets)
 
     def run_worker(self, camera, stop) -> None:
-        """The real-time worker thread: the camera's newest frame, until ``stop`` is set."""
-        while not stop.is_set():
-            frame = camera.latest()
-            if frame is None:
-                stop.wait(0.002)
-                continue
-            self.process(frame)
+        """The real-time worker thread: the camera's newest frame, until ``stop`` is set; then the
+        tracker's pixel helper thread is joined (it holds at most the one frame being prepared)."""
+        try:
+            while not stop.is_set():
+                frame = camera.latest()
+                if frame is None:
+                    stop.wait(0.002)
+                    continue
+                self.process(frame)
+        finally:
+            self.close()

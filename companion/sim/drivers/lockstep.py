@@ -311,6 +311,7 @@ class LockstepFlight:
                 res = self.link.stop_offboard(r.timeout_s)
                 app.handle(C.HoldResult(res.ok, res.reason, r.purpose))
         self.link.close()
+        app.stage.close()  # the tracker's pixel helper thread, if the flight started it
         app.apply(app.core.finish(reason))
 
     def _report(self, wall_s: float) -> dict:
