@@ -205,6 +205,14 @@ class StandoffConfig(_Section):
                               # not fed to the size filter, and the push may only brake (0 = off)
     aspect_ref_s: Pos = 3.0  # time constant of that reference (viewpoint changes are slow)
     speed_model_leak_per_s: NonNeg = 0.0  # model-free speed bound: v' = a_cmd - leak v, push <= leak v_max + (v_max - v)/1 s; 0 = off
+    ground_range: bool = False  # also range the target by where its box's bottom meets flat ground (height from
+                                # PX4); the closer of that and the size reading brakes.  Needs assumed_target_height_m
+
+    @model_validator(mode="after")
+    def _ground_range_needs_a_height(self) -> "StandoffConfig":
+        if self.ground_range and not self.assumed_target_height_m > 0.0:
+            raise ValueError("ground_range needs assumed_target_height_m > 0 (the stand-off in metres)")
+        return self
 
 
 class AltitudeGuardConfig(_Section):

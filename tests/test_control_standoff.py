@@ -70,3 +70,67 @@ def test_push_is_always_bounded_and_finite(heights, prof):
     for i, h in enumerate(heights):
         a, info = r.step(i * 0.01, h, i // 2)
         assert math.isfinite(a) and abs(a) <= A_MAX[id(cfg)] + 1e-12
+
+
+def test_ground_range_of_the_feet_on_flat_ground():
+    """A point on the ground 6 m ahead, seen from 1.8 m up with the camera looking 8 deg down and
+    the body level or pitched: the ray through its pixel meets the ground 6 m away."""
+    from companion.frames import PinholeCamera, quat_from_euler_zyx, quat_to_rot
+    from companion.control.standoff import ground_range_m
+
+    cam = PinholeCamera(520.0, 520.0, 480.0, 272.0, 960, 544, -8.0)
+    for pitch_deg in (-10.0, 0.0, 8.0):
+        R = quat_to_rot(quat_from_euler_zyx(0.0, math.radians(pitch_deg), 0.3))
+        feet = np.array([6.0 * math.cos(0.3), 6.0 * math.sin(0.3), 0.0])  # NED, yaw 0.3 rad
+        uv = cam.project_ned(feet, np.array([0.0, 0.0, -1.8]), R)[0]
+        assert math.isclose(ground_range_m(uv[0], uv[1], cam, R, 1.8), 6.0, rel_tol=1e-6)
+    level = quat_to_rot(quat_from_euler_zyx(0.0, 0.0, 0.0))
+    assert ground_range_m(480.0, 272.0 - 520.0 * math.tan(math.radians(7.0)), cam, level, 1.8) is None  # above 2 deg
+    assert ground_range_m(480.0, 400.0, cam, level, None) is None
+
+
+def test_ground_range_brakes_on_a_box_cut_short_never_pushes():
+    """A box 20 % short (the head missed) at the stand-off reads far by its size: the push is a
+    push without the ground range, none with it; a ground range farther than the size's changes nothing."""
+    cfg = OUT.model_copy(update={"accel_filter_s": 0.0, "ground_range": True})
+    d_star = 520.0 * cfg.assumed_target_height_m / (cfg.target_height_frac * 544)
+    h_short = 0.8 * cfg.target_height_frac * 544
+    a_size = a_ground = a_far = None
+    for i in range(30):
+        r_args = (i / 60, h_short, i)
+        if i == 0:
+            r0, r1, r2 = _reg(cfg.model_copy(update={"ground_range": False})), _reg(cfg), _reg(cfg)
+        a_size, _ = r0.step(*r_args)
+        a_ground, info = r1.step(*r_args, range_ground_m=d_star)
+        a_far, info_far = r2.step(*r_args, range_ground_m=3.0 * d_star)
+    assert a_size > 0.5 and abs(a_ground) < 0.05 and math.isclose(info["standoff_rho"], 1.0, rel_tol=1e-6)
+    assert math.isclose(a_far, a_size, rel_tol=1e-9) and info_far["standoff_rho"] == info_far["standoff_rho_size"]
+
+
+def test_ground_range_needs_a_prior_height():
+    import pytest
+    from companion.config import ProfileError
+
+    with pytest.raises(ProfileError):
+        load_profile("indoor").with_overrides({"controller.standoff.assumed_target_height_m": 0.0})
+
+
+def test_the_size_filter_predicts_the_growth_the_push_builds():
+    """Closing from rest at 2 m/s^2 on a target 1 m tall from 8 m: the growth rate with the
+    commanded acceleration fed forward lags less than without."""
+    errs = {}
+    for ff in (False, True):
+        cfg = IND.model_copy(update={"rate_process_noise": 0.03, "assumed_target_height_m": 1.0 if ff else 0.0,
+                                     "ground_range": False})
+        r = _reg(cfg)
+        d, v, e = 8.0, 0.0, []
+        for i in range(90):
+            t = i / 60
+            h = 520.0 * 1.0 / d
+            _, info = r.step(t, h, i)
+            r.observe_accel(t, 2.0)
+            e.append(abs(info["eta_1ps"] - v / d))
+            v += 2.0 / 60
+            d -= v / 60
+        errs[ff] = float(np.mean(e[30:]))
+    assert errs[True] < 0.5 * errs[False]

@@ -21,7 +21,10 @@ used only when ``assumed_target_height_m`` > 0 (e.g. 1.7 m for a person); withou
 bounded in relative terms by the time-to-contact limit alone.  rho is floored at
 1 / (1 + range_error_max) so a tiny far box does not ask for an unbounded push.  ln h and eta come
 from a small constant-velocity Kalman filter on ln h fed with the chosen detection's height, so the rate is
-not a raw difference of noisy boxes.  Units: m/s^2 out, forward along body x (FLU).
+not a raw difference of noisy boxes.  With a prior target height its prediction carries the known
+part of d eta / dt = a_c / d_hat + eta^2 (a_c: the forward acceleration the controller commanded):
+a smooth (low process noise) filter lags the closing speed the drone's own push builds, and the
+approach overshot the stand-off by that lag (oracle occlusion seed 1: 6.7 m wanted, 5.2 m reached).  Units: m/s^2 out, forward along body x (FLU).
 
 Robustness to a loose, jumpy detector (beyond the first version; each off at its default):
 
@@ -37,6 +40,14 @@ Robustness to a loose, jumpy detector (beyond the first version; each off at its
   embedded detector near the bin: 26 x 116 px or 72 x 72 px where the bin was 98 x 189): its
   height is not fed to the filter and the push brakes the commanded speed (v_m below) to zero,
   until the aspect is plausible again;
+* ``ground_range`` (needs ``assumed_target_height_m``): the target stands on the ground, so the
+  ray through its box's bottom centre meets the ground at its range, d_g = height x (horizontal /
+  vertical part of the ray) from the vehicle's height above the ground and attitude: a range that
+  does not depend on the box's height.  The regulator uses rho = max(rho_size, d*_m / d_g) (d*_m =
+  f_y H_assumed / h*, the stand-off in metres): the closer reading.  The embedded detector's box on
+  a walker misses the head (~20 % short: size range 15-25 % long, the approach went to 3.4-4.0 m of
+  a 6.7 m stand-off and into the trees in occlusion seeds 0, 1) while its bottom is on the feet
+  (ground range within 5 % of the truth there);
 * a speed bound that does not trust the box at all: v_m, the integral of the forward acceleration
   the controller itself commanded (``observe_accel``), leaking at ``speed_model_leak_per_s`` (a
   conservative drag: lower leak = higher v_m = earlier cap), and the push is capped at
@@ -51,6 +62,26 @@ import math
 import numpy as np
 
 RHO_GAIN_MIN = 0.5
+# the growth-rate feed-forward's guards: a box that fills the view (d_hat -> 0) or a wild rate
+# estimate must not drive the filter's prediction by themselves
+D_FF_MIN_M = 0.5
+ETA_FF_MAX_1PS = 2.0
+GROUND_MIN_DEPRESSION_DEG = 2.0  # a ray flatter than this meets the ground too far (and too noisily) away
+
+
+def ground_range_m(u_px: float, v_px: float, camera, R_frd_to_ned: np.ndarray, height_m: float | None,
+                   min_depression_deg: float = GROUND_MIN_DEPRESSION_DEG) -> float | None:
+    """Horizontal range (m) to where the ray through pixel (u, v) -- the box's bottom centre, the
+    target's feet -- meets flat ground ``height_m`` below the camera; None when the height is
+    unknown or the ray is less than ``min_depression_deg`` below the horizon (far: no range)."""
+    if height_m is None or not (math.isfinite(height_m) and height_m > 0.0):
+        return None
+    ray = np.asarray(R_frd_to_ned, dtype=float) @ camera.R_cam_to_frd @ np.array(
+        [(u_px - camera.cx_px) / camera.fx_px, (v_px - camera.cy_px) / camera.fy_px, 1.0])
+    n = float(np.linalg.norm(ray))
+    if not (n > 0.0) or ray[2] / n < math.sin(math.radians(min_depression_deg)):  # NED: z down
+        return None
+    return float(height_m * math.hypot(ray[0], ray[1]) / ray[2])
 
 
 class LogSizeFilter:
@@ -69,7 +100,9 @@ class LogSizeFilter:
     def ready(self) -> bool:
         return self.t_s is not None
 
-    def predict(self, t_s: float) -> None:
+    def predict(self, t_s: float, u_1ps2: float = 0.0) -> None:
+        """Advance to t_s; ``u_1ps2``: a known rate of the growth rate (d eta / dt, 1/s^2) held over
+        the step (the regulator's feed-forward of its own acceleration, see StandoffRegulator.step)."""
         if self.t_s is None:
             return
         dt = t_s - self.t_s
@@ -77,21 +110,22 @@ class LogSizeFilter:
             return
         F = np.array([[1.0, dt], [0.0, 1.0]])
         Q = self.q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
-        self.x = F @ self.x
+        self.x = F @ self.x + np.array([0.5 * dt * dt, dt]) * u_1ps2
         self.P = F @ self.P @ F.T + Q
         self.t_s = t_s
 
-    def innovation(self, t_s: float, h_px: float, sigma_px: float, sigma_rel: float = 0.0) -> float:
+    def innovation(self, t_s: float, h_px: float, sigma_px: float, sigma_rel: float = 0.0,
+                   u_1ps2: float = 0.0) -> float:
         """|ln h - predicted ln h| / its sigma at t_s (0 before the first update); no state change."""
         if self.t_s is None:
             return 0.0
         dt = max(0.0, t_s - self.t_s)
-        x0 = self.x[0] + dt * self.x[1]
+        x0 = self.x[0] + dt * self.x[1] + 0.5 * dt * dt * u_1ps2
         p00 = self.P[0, 0] + 2 * dt * self.P[0, 1] + dt * dt * self.P[1, 1] + self.q * dt**3 / 3
         r = (sigma_px / max(h_px, 1.0)) ** 2 + sigma_rel**2
         return abs(math.log(max(h_px, 1.0)) - x0) / math.sqrt(p00 + r)
 
-    def update(self, t_s: float, h_px: float, sigma_px: float, sigma_rel: float = 0.0) -> None:
+    def update(self, t_s: float, h_px: float, sigma_px: float, sigma_rel: float = 0.0, u_1ps2: float = 0.0) -> None:
         z = math.log(max(h_px, 1.0))
         r = (sigma_px / max(h_px, 1.0)) ** 2 + sigma_rel**2
         if self.t_s is None:
@@ -99,7 +133,7 @@ class LogSizeFilter:
             self.P = np.diag([r, 0.25])  # growth rate unknown: +-0.5 /s
             self.t_s = t_s
             return
-        self.predict(t_s)
+        self.predict(t_s, u_1ps2)
         H = np.array([1.0, 0.0])
         S = float(H @ self.P @ H) + r
         K = self.P @ H / S
@@ -118,6 +152,7 @@ class StandoffRegulator:
         self.filter = LogSizeFilter(cfg.rate_process_noise)
         # the speed model survives resets (a re-acquisition does not stop the vehicle)
         self.v_model = 0.0  # integral of the commanded forward acceleration (m/s), see observe_accel
+        self.a_fwd_mps2 = 0.0  # the newest commanded forward acceleration (the size filter's feed-forward)
         self._t_acc: float | None = None
         self.reset()
 
@@ -134,6 +169,8 @@ class StandoffRegulator:
         """The forward (heading-frame) acceleration the controller commanded at t_s, after its limits:
         integrated, with the configured leak, into v_model."""
         leak = self.cfg.speed_model_leak_per_s
+        if math.isfinite(a_fwd_mps2):
+            self.a_fwd_mps2 = float(a_fwd_mps2)
         if self._t_acc is not None and leak > 0.0 and math.isfinite(a_fwd_mps2):
             dt = max(t_s - self._t_acc, 0.0)
             if dt <= 0.1:
@@ -157,13 +194,29 @@ class StandoffRegulator:
         self._t_aspect = t_s
         return ok
 
-    def step(self, t_s: float, h_px: float, key, w_px: float | None = None, bound_scale: float = 1.0) -> tuple[float, dict]:
+    def _growth_feed_forward(self) -> float:
+        """d eta / dt (1/s^2) that the kinematics predict before the box shows it: eta = v_c / d, so
+        d eta / dt = a_c / d + eta^2 (a_c: the closing acceleration, here the forward acceleration
+        the controller itself commanded; the target's own acceleration stays unknown).  Needs the
+        range d_hat = f_y H / h, so only with ``assumed_target_height_m`` > 0; 0 otherwise."""
+        f, H = self.filter, self.cfg.assumed_target_height_m
+        if not (f.ready and H > 0.0):
+            return 0.0
+        eta = min(max(float(f.x[1]), -ETA_FF_MAX_1PS), ETA_FF_MAX_1PS)
+        d_hat = self.fy_px * H / math.exp(float(f.x[0]))
+        return self.a_fwd_mps2 / max(d_hat, D_FF_MIN_M) + eta * eta
+
+    def step(self, t_s: float, h_px: float, key, w_px: float | None = None, bound_scale: float = 1.0,
+             range_ground_m: float | None = None) -> tuple[float, dict]:
         """``h_px``: the newest measured box height; ``key`` changes when it is a new measurement
         (the frame sequence number): otherwise the filter only predicts.  ``bound_scale`` (0..1,
-        :mod:`companion.control.timing`) scales the push bound and the closing-speed bounds."""
+        :mod:`companion.control.timing`) scales the push bound and the closing-speed bounds.
+        ``range_ground_m``: the flat-ground range to the box's bottom (:func:`ground_range_m`), read
+        only with ``ground_range`` on (see the module doc)."""
         c = self.cfg
         v_max = c.speed_max_mps * bound_scale
         a_max = self.accel_max_mps2 * bound_scale
+        u = self._growth_feed_forward()
         gated = False
         if key != self._last_key or not self.filter.ready:
             self._last_key = key
@@ -171,7 +224,7 @@ class StandoffRegulator:
             if self._implausible and self.filter.ready:
                 gated = True
             elif (c.size_gate_sigma > 0.0 and self.filter.ready
-                    and self.filter.innovation(t_s, h_px, c.size_noise_px, c.size_noise_rel) > c.size_gate_sigma):
+                    and self.filter.innovation(t_s, h_px, c.size_noise_px, c.size_noise_rel, u) > c.size_gate_sigma):
                 self._rejects += 1
                 gated = True
                 shrink = math.log(max(h_px, 1.0)) < float(self.filter.x[0])
@@ -184,16 +237,24 @@ class StandoffRegulator:
             else:
                 self._rejects = 0
             if gated:
-                self.filter.predict(t_s)
+                self.filter.predict(t_s, u)
                 if self._implausible:
                     self._rejects = 0
             else:
-                self.filter.update(t_s, h_px, c.size_noise_px, c.size_noise_rel)
+                self.filter.update(t_s, h_px, c.size_noise_px, c.size_noise_rel, u)
         else:
-            self.filter.predict(t_s)
+            self.filter.predict(t_s, u)
         h = math.exp(float(self.filter.x[0]))
         eta = float(self.filter.x[1])
-        rho = max(h / self.h_star_px, 1.0 / (1.0 + c.range_error_max))
+        rho_size = h / self.h_star_px
+        rho_ground = math.nan
+        if c.ground_range and range_ground_m is not None and range_ground_m > 0.0 and c.assumed_target_height_m > 0.0:
+            # the stand-off range the size regulator aims at, in metres (the prior height at h*)
+            rho_ground = self.fy_px * c.assumed_target_height_m / self.h_star_px / range_ground_m
+        # the closer of the two readings: a box cut short (head or feet missed) reads "far" by size
+        # but not by where its bottom meets the ground; a box cut at the bottom reads far by both
+        rho = max(rho_size, rho_ground) if math.isfinite(rho_ground) else rho_size
+        rho = max(rho, 1.0 / (1.0 + c.range_error_max))
         e = 1.0 / rho - 1.0
         lam = c.gain_size_mps2 / max(c.gain_rate_mps, 1e-6)
         eta_lim = bound_scale / c.min_time_to_contact_s
@@ -224,7 +285,9 @@ class StandoffRegulator:
             k = min(1.0, max(0.0, t_s - self._t) / (c.accel_filter_s + 1e-12))
             a = self._a + k * (a - self._a)
         self._a, self._t = a, t_s
-        info = {"standoff_rho": rho, "standoff_e": e, "eta_1ps": eta,
+        info = {"standoff_rho": rho, "standoff_rho_size": rho_size, "standoff_rho_ground": rho_ground,
+                "range_ground_m": range_ground_m if range_ground_m is not None else math.nan,
+                "standoff_e": e, "eta_1ps": eta,
                 "ttc_s": (1.0 / eta) if eta > 1e-6 else math.inf, "closing_speed_mps": v_hat, "eta_ref_1ps": eta_ref,
                 "a_bar_mps2": a, "v_model_mps": self.v_model, "a_speed_max_mps2": a_speed,
                 "size_gated": gated, "aspect_implausible": self._implausible, "push_bound_mps2": a_max,

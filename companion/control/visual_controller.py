@@ -50,7 +50,7 @@ import numpy as np
 
 from companion.control import altitude, law
 from companion.control.law import _clip
-from companion.control.standoff import StandoffRegulator
+from companion.control.standoff import StandoffRegulator, ground_range_m
 from companion.control.timing import PerceptionTiming
 from companion.frames import (
     GRAVITY_MPS2,
@@ -250,7 +250,14 @@ class VisualController:
                 h_px = float(mb[3]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[3] > 0) else float(box[3])
                 key = estimate.frame_seq if estimate.frame_seq >= 0 else tuple(np.round(mb, 3))
                 w_px = float(mb[2]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[2] > 0) else None
-                a_bar, sinfo = self.standoff.step(t_s, h_px, key, w_px, bound_scale=sc)
+                d_g = None
+                if cfg.standoff.ground_range:
+                    h_agl, _src = altitude.height_above_ground_m(getattr(imu, "z_ned_m", None),
+                                                                 getattr(imu, "distance_bottom_m", None), tilt_rad(q))
+                    if float(box[1] + box[3]) < self.camera.height_px - 1.0:  # feet in the view
+                        d_g = ground_range_m(float(box[0] + 0.5 * box[2]), float(box[1] + box[3]), self.camera,
+                                             quat_to_rot(q), h_agl)
+                a_bar, sinfo = self.standoff.step(t_s, h_px, key, w_px, bound_scale=sc, range_ground_m=d_g)
                 info.update(sinfo)
                 # a fixed camera pitches with the push: bound it so the box stays in the view
                 half_box = math.atan2(0.5 * float(box[3]), self.camera.fy_px)
