@@ -460,3 +460,22 @@ def test_coasting_ends_in_the_loss_policy_never_an_endless_hover():
         f.track = TrackState.LOST
         steps = f.run(PROF.safety.level_out_s + 0.1)
         assert any(of(st, C.StopOffboard) for st in steps) and f.core.state == S.HANDING_BACK
+
+
+def test_a_target_reacquired_during_the_level_out_is_flown_on():
+    """LOST levels out; the tracker finding the target again inside level_out_s resumes tracking
+    (no hand-back); losing it again restarts the whole level-out."""
+    f = Flight()
+    f.engage()
+    f.track = TrackState.LOST
+    f.tick()
+    steps = f.run(0.5 * PROF.safety.level_out_s)
+    assert f.core.state == S.LOST and all(a.command.source == "level-out" for s in steps for a in of(s, C.Send))
+    f.track = TrackState.TRACKING
+    s = f.tick()
+    assert f.core.state == S.OFFBOARD_TRACKING and not of(s, C.StopOffboard)
+    assert [a.command.source for a in of(s, C.Send)] == ["test"] and f.core.counters.reacquired_in_level_out == 1
+    f.track = TrackState.LOST
+    steps = [f.tick()] + f.run(PROF.safety.level_out_s + 0.05)
+    first = next(i for i, st in enumerate(steps) if of(st, C.StopOffboard))
+    assert first * DT == pytest.approx(PROF.safety.level_out_s, abs=2 * DT) and f.core.state == S.HANDING_BACK

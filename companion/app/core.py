@@ -27,8 +27,8 @@ What the core promises (the app's safety rules, states in :mod:`companion.app.st
   rejected command, the operator's release, the target lost: stop sending FIRST
   (:class:`DisableCommanding`), then ask PX4 for HOLD (:class:`StopOffboard`) only when OFFBOARD
   is ours.  A lost target follows ``safety.target_lost_sequence``: an optional level-out
-  ("hold", ``level_out_s``), then HOLD, LAND or RTL (a refused LAND / RTL: HOLD); never an
-  endless hover in OFFBOARD.  The pilot (or PX4's failsafe) leaving OFFBOARD: yield, never request a mode.
+  ("hold", ``level_out_s``: a target the tracker re-acquires meanwhile is flown on), then HOLD,
+  LAND or RTL (a refused LAND / RTL: HOLD); never an endless hover in OFFBOARD.  The pilot (or PX4's failsafe) leaving OFFBOARD: yield, never request a mode.
 * Stop (:meth:`shutdown`): hand back if engaged, then DONE.
 """
 
@@ -322,7 +322,13 @@ class FlightCore:
                 self._transition(S.OFFBOARD_TRACKING, "target re-acquired")
             self._command(self.command_source, est, imu, now)
         elif st == S.LOST:
-            if now - self._lost_t >= safety.level_out_s:
+            if track == TrackState.TRACKING:
+                # the level-out is the wait for the target: a re-acquisition inside it flies on (the
+                # tracker's LOST search is appearance-only, over the whole image)
+                self.counters.reacquired_in_level_out += 1
+                self._transition(S.OFFBOARD_TRACKING, "target re-acquired during the level-out")
+                self._command(self.command_source, est, imu, now)
+            elif now - self._lost_t >= safety.level_out_s:
                 self._lost_exit("level-out done")
             else:
                 self._command(self._level_out, est, imu, now)

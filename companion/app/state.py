@@ -4,6 +4,7 @@ State machine (system.md, implemented in :mod:`companion.app.core`)::
 
     CONNECTING -> WAITING_FOR_TARGET -> ARMED_STREAMING -> OFFBOARD_TRACKING <-> COASTING
                                                         \\-> LOST (level-out) -> HANDING_BACK
+                                                            LOST -- re-acquired in the level-out --> OFFBOARD_TRACKING
     any commanding state -- watchdog / link / telemetry / release / SIGTERM --> HANDING_BACK
     HANDING_BACK (offboard stop -> PX4 HOLD) -> WAITING_FOR_TARGET | DONE
     pilot leaves OFFBOARD -> WAITING_FOR_TARGET (yield: no mode request, never re-engages by itself)
@@ -60,6 +61,7 @@ class Counters:
     predict_skipped: int = 0  # tracker busy in update: the last estimate reused
     prompts: int = 0
     arm_failures: int = 0
+    reacquired_in_level_out: int = 0  # LOST -> OFFBOARD_TRACKING: the tracker found the target during the level-out
 
     def as_dict(self) -> dict:
         return asdict(self)
