@@ -158,3 +158,60 @@ def test_nanotrack_layer_tracks_and_drives_the_tracker():
         est = tr.update(Detections.empty(0.1 * k, k, (640, 480)), image_bgr=big(100 + 3 * k, 100))
     assert est.state == TrackState.TRACKING
     assert abs(est.measured_box_xywh_px[0] - (200 + 24)) <= 5
+
+
+def test_nanotrack_fuse_keeps_its_centre_and_takes_only_scale_from_an_agreeing_proposal():
+    cfg = _nano_cfg("/x", template_blend=0.3, template_min_conf=0.9)
+    layer = NanoTemplate(cfg, factory=None)  # fuse() is pure: no tracker is built
+    tmpl, prop = np.array([100.0, 100.0, 40.0, 40.0]), np.array([96.0, 90.0, 60.0, 50.0])
+    box = layer.fuse(prop, tmpl, 0.95, True)
+    np.testing.assert_allclose(box[:2] + box[2:] / 2, [120.0, 120.0])  # the template's centre
+    np.testing.assert_allclose(box[2:], 0.3 * prop[2:] + 0.7 * tmpl[2:])  # the blend's size
+    np.testing.assert_allclose(layer.fuse(prop, tmpl, 0.5, True), prop)  # unsure (lost) template: the proposal
+    np.testing.assert_allclose(layer.fuse(prop, tmpl + [200, 0, 0, 0], 0.95, True), prop)  # disagree
+    np.testing.assert_allclose(layer.fuse(None, tmpl, 0.95, True), tmpl)  # carried
+
+
+class _ScriptedDcf:
+    """The learned-online layer's interface, seeing the target where the test says (psr 50)."""
+
+    ready = True
+
+    def __init__(self):
+        self.at = None
+
+    def reset(self):
+        pass
+
+    def start(self, image, box):
+        self.at = np.asarray(box, float)
+
+    def learn(self, box):
+        pass
+
+    def locate(self, image, prior):
+        from companion.tracking.learned import DcfResult
+
+        return DcfResult(box=self.at.copy(), peak=1.0, psr=50.0, response=np.zeros((2, 2)), centre_xy=(0.0, 0.0),
+                         cell_px=8.0)
+
+
+@needs_nano
+def test_a_confident_nanotrack_leads_the_correlation_filter_and_the_state_says_when_they_disagree():
+    # The target moves right with no proposals; the correlation filter claims it stayed behind.  The
+    # confident learned template keeps the box (COASTING while the two disagree, no jump to the
+    # filter's peak, NanoTrack not re-initialised there) and TRACKING resumes when they agree again.
+    big = lambda x, y: cv2.resize(_image(x, y), (640, 480), interpolation=cv2.INTER_NEAREST)  # noqa: E731
+    cfg = _nano_cfg(NANO, template_blend=0.3, template_min_conf=0.9, template_lead=True, lambda_dcf=3.0)
+    dcf = _ScriptedDcf()
+    tr = Tracker(cfg, None, refiner=build_template_layer(cfg), learned=dcf)
+    tr.select_box(np.array([200.0, 200.0, 40.0, 60.0]), Detections.empty(0.0, 0, (640, 480)), image_bgr=big(100, 100))
+    for k in range(1, 6):
+        est = tr.update(Detections.empty(0.1 * k, k, (640, 480)), image_bgr=big(100 + 5 * k, 100))
+        if k >= 3:  # 30 px and more from the filter's peak (IOU < 0.3): they disagree
+            assert est.state == TrackState.COASTING
+            # the estimate follows the template (the EKF lags it a few px), not the filter's peak at x = 200
+            assert abs(est.box_xywh_px[0] - (200 + 10 * k)) <= 10 and est.box_xywh_px[0] >= 220
+    dcf.at = np.array([260.0, 200.0, 40.0, 60.0])  # the filter finds the target again
+    est = tr.update(Detections.empty(0.6, 6, (640, 480)), image_bgr=big(130, 100))
+    assert est.state == TrackState.TRACKING and abs(est.measured_box_xywh_px[0] - 260) <= 5

@@ -20,8 +20,12 @@ class Choice:
     def _choose(self, boxes, s, terms, t, tmpl_box, tmpl_conf, use_tmpl):
         """The paper's choice (+ the template layer): the best box scoring the state's threshold."""
         cfg = self.cfg
-        thr = cfg.accept_score_min if self.state == TrackState.TRACKING else cfg.reacquire_score_min
-        lead = (use_tmpl and getattr(cfg, "template_lead", False) and self.state == TrackState.TRACKING
+        # a confident learned template (NanoTrack) still follows the target while the state is
+        # COASTING (the layers disagree): its own score, not the state, says whether it has lost it
+        following = self.state == TrackState.TRACKING or (
+            self.state == TrackState.COASTING and self._learned_template_leads(use_tmpl, tmpl_box, tmpl_conf))
+        thr = cfg.accept_score_min if following else cfg.reacquire_score_min
+        lead = (use_tmpl and getattr(cfg, "template_lead", False) and following
                 and tmpl_box is not None and tmpl_conf >= cfg.template_min_conf)
         if lead and len(boxes):
             # Template-led: a proposal that disagrees with a confident template is a distractor until
@@ -44,10 +48,16 @@ class Choice:
         elif self._disagree_since is None:
             self._disagree_since = t
         if use_tmpl:
-            chosen = self.refiner.fuse(chosen, tmpl_box, tmpl_conf, self.state == TrackState.TRACKING)
+            chosen = self.refiner.fuse(chosen, tmpl_box, tmpl_conf, following)
             if chosen is not None and not from_proposal:
                 self._score = float(tmpl_conf)
         return chosen, best, from_proposal
+
+    def _learned_template_leads(self, use_tmpl, tmpl_box, tmpl_conf) -> bool:
+        """A learned template layer (``refiner.learned``: NanoTrack) that is confident leads the
+        other layers: it places the target better than they do and knows when it has lost it."""
+        return (use_tmpl and getattr(self.refiner, "learned", False) and tmpl_box is not None
+                and tmpl_conf >= self.cfg.template_min_conf)
 
     def _choose_learned(self, boxes, s, terms, res, t, tmpl_box, tmpl_conf, use_tmpl):
         """With the learned layer: its filter *sees* the target when its peak-to-sidelobe ratio is
@@ -65,11 +75,15 @@ class Choice:
             terms["dcf"] = cfg.lambda_dcf * iou_d
             s = s + terms["dcf"]
         chosen, best, from_proposal = self._choose(boxes, s, terms, t, tmpl_box, tmpl_conf, use_tmpl)
-        if not seen:
-            return chosen, best, from_proposal, False
+        if not seen:  # a blind filter does not contradict a confident learned template
+            return chosen, best, from_proposal, chosen is not None and self._learned_template_leads(use_tmpl, tmpl_box, tmpl_conf)
         if chosen is not None and iou_one_to_many(res.box, np.asarray(chosen, float)[None])[0] >= cfg.template_fuse_min_iou:
             c = 0.5 * (chosen[:2] + chosen[2:] / 2 + res.box[:2] + res.box[2:] / 2)
             return np.array([c[0] - chosen[2] / 2, c[1] - chosen[3] / 2, chosen[2], chosen[3]]), best, from_proposal, True
+        if chosen is not None and self._learned_template_leads(use_tmpl, tmpl_box, tmpl_conf):
+            # the filter sees the target elsewhere than a confident learned template: the template
+            # keeps the box (it re-detects better than the filter), the state says COASTING
+            return chosen, best, from_proposal, False
         box = np.asarray(res.box, float)  # the filter leads: its peak, the prior's size (the template refines)
         if use_tmpl:
             box = self.refiner.fuse(box, tmpl_box, tmpl_conf, True)

@@ -152,7 +152,26 @@ class CsrtTemplate(_Layer):
 
 
 class NanoTemplate(CsrtTemplate):
-    """``cv2.TrackerNano`` behind the CSRT layer's interface; build it with :func:`nanotrack_factory`."""
+    """``cv2.TrackerNano`` behind the CSRT layer's interface; build it with :func:`nanotrack_factory`.
+
+    A learned Siamese tracker places the target more precisely than the loose proposals (their
+    mean IoU with the truth is ~0.67 even when the right one is picked), but its scale follows a
+    fast approach or retreat only slowly (a per-frame scale penalty).  So where a proposal agrees
+    with it, the fused box keeps the template's centre and takes only the size from the blend
+    (``template_blend`` = the proposal's weight in it); a disagreeing or missing proposal leaves
+    the CSRT rule (the proposal alone, or the template carried)."""
+
+    learned = True  # a learned tracker: leads the other layers while confident (Choice._learned_template_leads)
+
+    def fuse(self, chosen, tmpl_box, conf: float, tracking: bool):
+        cfg = self.cfg
+        if (chosen is not None and tmpl_box is not None and conf >= cfg.template_min_conf
+                and _iou(chosen, tmpl_box) >= cfg.template_fuse_min_iou):
+            t, c = np.asarray(tmpl_box, float), np.asarray(chosen, float)
+            size = cfg.template_blend * c[2:] + (1 - cfg.template_blend) * t[2:]
+            centre = t[:2] + t[2:] / 2
+            return np.array([centre[0] - size[0] / 2, centre[1] - size[1] / 2, size[0], size[1]])
+        return super().fuse(chosen, tmpl_box, conf, tracking)
 
     def _confidence(self) -> float:
         c = float(self._t.getTrackingScore())
