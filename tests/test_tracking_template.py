@@ -215,3 +215,13 @@ def test_a_confident_nanotrack_leads_the_correlation_filter_and_the_state_says_w
     dcf.at = np.array([260.0, 200.0, 40.0, 60.0])  # the filter finds the target again
     est = tr.update(Detections.empty(0.6, 6, (640, 480)), image_bgr=big(130, 100))
     assert est.state == TrackState.TRACKING and abs(est.measured_box_xywh_px[0] - 260) <= 5
+
+
+@needs_nano
+def test_the_shipped_nanotrack_profile_builds_the_learned_layer_from_the_users_folder():
+    from companion.config import load_profile
+
+    prof = load_profile("nanotrack").with_overrides({"tracker.template_weights_dir": str(NANO)})
+    assert prof.tracker.template_backend == "nanotrack" and prof.tracker.template_lead
+    layer = build_template_layer(prof.tracker)
+    assert isinstance(layer, NanoTemplate) and layer.learned
