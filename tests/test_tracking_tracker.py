@@ -200,3 +200,35 @@ def test_learned_layer_follows_the_target_and_coasts_when_it_is_gone():
         assert abs(est.box_xywh_px[0] - (150 + 4 * k)) < 8 and abs(est.box_xywh_px[1] - 150) < 8, (k, est.box_xywh_px)
     states = [tr.update(none(k), image_bgr=frame(k, visible=False)).state for k in range(15, 25)]
     assert TrackState.TRACKING not in states[2:], states
+
+
+def test_layers_learn_nothing_from_a_box_the_learned_layer_does_not_confirm():
+    """The target leaves; a proposal on the background is still chosen (the estimate follows it:
+    COASTING), but the correlation filter and the template layer are not trained on it: the filter
+    keeps the target's model (its learn count stays) and the template is not re-learnt there."""
+    rng = np.random.default_rng(5)
+    bg = np.full((360, 480, 3), 90, np.uint8)  # featureless: once the target is gone the filter sees nothing
+    patch = _textured(rng, 48, 40, 3)
+    cfg = TrackerConfig(lambda_dcf=3.0, lambda_template=3.0, template_backend="ncc", accept_score_min=0.0,
+                        reacquire_score_min=0.0)
+    tr = Tracker(cfg, None)
+
+    def frame(k, visible=True):
+        img = bg.copy()
+        if visible:
+            img[150:198, 150 + 4 * k:190 + 4 * k] = patch
+        return img
+
+    dets = lambda k, box: _dets(k / 10, k, [box], size=(480, 360))  # noqa: E731
+    tr.select_box(np.array([150.0, 150.0, 40.0, 48.0]), dets(0, [150, 150, 40, 48]), image_bgr=frame(0))
+    for k in range(1, 8):
+        assert tr.update(dets(k, [150 + 4 * k, 150, 40, 48]), image_bgr=frame(k)).state == TrackState.TRACKING
+    learnt = tr.learned.filter.frames
+    tmpl = tr.refiner._tmpl.copy()
+    states = []
+    for k in range(8, 16):  # gone; the only proposal drifts over the background
+        states.append(tr.update(dets(k, [182 + 2 * (k - 8), 150, 40, 48]), image_bgr=frame(k, visible=False)).state)
+    assert TrackState.TRACKING not in states[2:], states
+    np.testing.assert_allclose(tr.predict(1.6, None).box_xywh_px[0], 196, atol=4)  # the estimate followed it
+    assert tr.learned.filter.frames <= learnt + 2  # at most the frames still confirmed as it left
+    assert np.abs(tr.refiner._tmpl - tmpl).mean() < 0.5 * np.abs(tmpl - tmpl.mean()).mean()

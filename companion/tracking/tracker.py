@@ -366,7 +366,7 @@ class Tracker(Choice, PixelPhase):
                 self.state = TrackState.COASTING
             self._advance(t, None)
             self._measured = None
-            return self._estimate(t), (chosen.copy() if use_tmpl else None)
+            return self._estimate(t), None  # the layers learn only what the filter confirmed as the target
         if chosen is None:
             if self.state == TrackState.TRACKING:
                 self.state = TrackState.COASTING
