@@ -1,7 +1,7 @@
 """The operator's HTTP server: live view, click-to-select, release, status (stdlib asyncio only).
 
 Bound to ``profile.prompt.host:port`` (127.0.0.1:8765 by default).  Bound off loopback the profile
-must carry ``prompt.token`` (config.py enforces it); whenever a token is set, every ``/api/`` and
+must carry ``prompt.token`` (companion.config enforces it); whenever a token is set, every ``/api/`` and
 ``/stream.mjpg`` request must carry it, as the header ``X-Companion-Token: T`` or the query
 parameter ``?token=T``.
 

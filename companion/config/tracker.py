@@ -1,0 +1,87 @@
+"""The multi-layered tracker's section (method.md section 2, and the layers beyond the paper)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field, model_validator
+
+from companion.config._base import NonNeg, Pos, Unit, _Section
+
+# --------------------------------------------------------------------------- tracker
+class EkfConfig(_Section):
+    """Constant-velocity box EKF with gyro compensation (method.md section 2)."""
+
+    q_diag: Annotated[list[NonNeg], Field(min_length=6, max_length=6)] = [0.01, 0.01, 0.01, 0.01, 0.1, 0.1]
+    r_diag: Annotated[list[Pos], Field(min_length=4, max_length=4)] = [0.5, 0.5, 0.5, 0.5]
+    initial_velocity_var_px2ps2: Pos = 100.0
+    use_gyro: bool = True
+    q_reference_dt_s: Pos = 0.01  # Q is given per step of this length (the paper's 100 Hz IMU rate)
+    max_step_s: Pos = 0.02  # longer predictions are split into sub-steps (flow integration)
+
+
+class TrackerConfig(_Section):
+    """The multi-layered tracker (method.md section 2)."""
+
+    lambda_iou: NonNeg = 3.0
+    lambda_ekf: NonNeg = 3.0
+    lambda_map: NonNeg = 4.0
+    memory_alpha: Unit = 0.9  # F_mem <- alpha F_mem + (1 - alpha) F_target
+    accept_score_min: NonNeg = 1.0  # best combined score below this: no association this frame
+    reacquire_score_min: NonNeg = 2.4  # while coasting, a box must score this much to re-acquire
+    coast_timeout_s: Pos = 2.0  # coasting longer than this = lost
+    gate_centre_factor: NonNeg = 3.0  # candidate boxes: centre within this many box sizes of the prediction
+    # Beyond the paper: the pixel template layer (companion/tracking/template.py) that refines the
+    # loose proposals.  lambda_template = 0 and template_carry = false switch it off.
+    lambda_template: NonNeg = 0.0  # weight of IOU(template box, b) in the combined score
+    template_backend: Literal["ncc", "csrt", "nanotrack", "off"] = "ncc"  # csrt needs opencv-contrib (else ncc)
+    # nanotrack: OpenCV's TrackerNano with the user's NanoTrack V2 ONNX files (*backbone*.onnx and
+    # *head*.onnx) in this folder (~ expanded; a relative path is taken from the working directory)
+    template_weights_dir: str = ""
+    template_blend: Unit = 0.5  # weight of the chosen proposal in the fused box (1 = proposal only)
+    template_fuse_min_iou: Unit = 0.3  # blend only when the proposal and the template agree this much
+    template_min_conf: Unit = 0.5  # template estimates below this confidence are ignored
+    template_carry: bool = False  # while TRACKING, the template's box stands in for a missing proposal
+    template_learn_rate: Unit = 0.1  # ncc: template <- (1 - r) template + r patch
+    template_search_factor: Pos = 3.0  # ncc: search window side, in box sizes
+    template_reinit_iou: Unit = 0.6  # csrt: re-initialise on the fused box below this IOU with its own
+    # Template-led association: while TRACKING with a confident template, only proposals that agree
+    # with it (IOU >= template_fuse_min_iou) may be chosen (they correct its scale); a disagreeing
+    # proposal may take over only after the template has found no agreeing proposal for
+    # template_lead_patience_s, and then only at reacquire_score_min (appearance-gated re-detection).
+    template_lead: bool = False
+    template_lead_patience_s: NonNeg = 0.5
+    # Beyond the paper: the learned-online layer (companion/tracking/learned.py), a correlation filter
+    # on the backbone's features of a search window.  While it sees the target (peak-to-sidelobe
+    # ratio >= dcf_psr_min) it scores boxes (lambda_dcf * IOU(b_dcf, b)) and places the box; the state
+    # is TRACKING only when it sees the target where the box is (else COASTING).  lambda_dcf = 0: off.
+    lambda_dcf: NonNeg = 0.0
+    dcf_psr_min: NonNeg = 10.0
+    # lambda_ekf when the tracker has had no gyro (None = lambda_ekf): on video without rate input
+    # the constant-velocity prediction alone is a weak cue (companion eval --ablation shows it).
+    lambda_ekf_no_gyro: NonNeg | None = None
+    ekf: EkfConfig = EkfConfig()
+
+    @model_validator(mode="after")
+    def _every_field_acts(self) -> "TrackerConfig":
+        """A field only another template backend reads, set to anything but its default, would be
+        silently ignored: refuse it (a layer switched off -- backend "off", a weight 0 -- is not an
+        error: the ablation switches layers off on any profile)."""
+        unread = []
+        if self.template_backend in ("csrt", "nanotrack"):
+            unread += ["template_learn_rate", "template_search_factor"]
+        if self.template_backend == "ncc":
+            unread += ["template_reinit_iou"]
+        if self.template_backend in ("ncc", "csrt"):
+            unread += ["template_weights_dir"]
+        bad = [k for k in unread if getattr(self, k) != type(self).model_fields[k].default]
+        if bad:
+            raise ValueError(f"template_backend = {self.template_backend!r} ignores "
+                             + ", ".join(f"tracker.{k}" for k in bad) + " (remove them, or pick the backend that reads them)")
+        return self
+
+    @model_validator(mode="after")
+    def _nanotrack_needs_weights(self) -> "TrackerConfig":
+        if self.template_backend == "nanotrack" and not self.template_weights_dir.strip():
+            raise ValueError("template_backend = \"nanotrack\" needs template_weights_dir (the folder of its two ONNX files)")
+        return self
