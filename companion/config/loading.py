@@ -17,6 +17,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+
 def shipped_profiles_dir() -> Path:
     env = os.environ.get("COMPANION_PROFILES_DIR")
     if env:
@@ -32,17 +33,6 @@ def resolve_profile_path(name_or_path: str | os.PathLike, relative_to: Path | No
             p = relative_to / p
         return p
     return shipped_profiles_dir() / f"{s}.toml"
-
-
-def _flatten(e: ValidationError) -> list[tuple[str, str]]:
-    out = []
-    for err in e.errors():
-        path = ".".join(str(x) for x in err["loc"]) or "<root>"
-        msg = err["msg"]
-        if err["type"] == "extra_forbidden":
-            msg = "unknown key"
-        out.append((path, msg))
-    return out
 
 
 def _merge(base: dict, child: dict) -> dict:
