@@ -132,12 +132,12 @@ class VisualController:
         ratio = min(max(h / self.standoff.h_star_px, 0.0), 1.0)
         return math.atan(math.tan(eps0) * ratio)
 
-    def _altitude_guard(self, f_d: np.ndarray, imu: ImuSample, q: np.ndarray, info: dict) -> np.ndarray:
-        """f_d with its vertical part bounded to the floor / ceiling (altitude.py); unknown height:
-        unchanged (info says so)."""
+    def _altitude_guard(self, f_d: np.ndarray, imu: ImuSample, height: tuple[float | None, str],
+                        info: dict) -> np.ndarray:
+        """f_d with its vertical part bounded to the floor / ceiling (altitude.py); ``height``: this
+        step's (height above ground, its source); unknown height: unchanged (info says so)."""
         g = self.cfg.altitude
-        h, src = altitude.height_above_ground_m(getattr(imu, "z_ned_m", None), getattr(imu, "distance_bottom_m", None),
-                                                tilt_rad(q))
+        h, src = height
         vz = getattr(imu, "vz_ned_mps", None)
         info["height_m"], info["height_source"] = h, src
         if h is None:
@@ -193,7 +193,11 @@ class VisualController:
         dt_yaw = nominal if (dt is None or restart) else min(max(dt, 0.0), 2.0 * nominal)
 
         # ---- image errors (the paper's setpoint, pitch-compensated)
-        R_enu = rot_frd_ned_to_flu_enu(quat_to_rot(q))
+        R_frd_ned = quat_to_rot(q)
+        R_enu = rot_frd_ned_to_flu_enu(R_frd_ned)
+        # height above ground, once per step: the stand-off's ground range and the altitude guard
+        height = altitude.height_above_ground_m(getattr(imu, "z_ned_m", None), getattr(imu, "distance_bottom_m", None),
+                                                tilt_rad(q))
         psi = yaw_of_rot(R_enu)
         eps = self._elevation(box)
         s = law.pitch_compensated_setpoint(self.camera, theta_frd, eps)
@@ -251,12 +255,9 @@ class VisualController:
                 key = estimate.frame_seq if estimate.frame_seq >= 0 else tuple(np.round(mb, 3))
                 w_px = float(mb[2]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[2] > 0) else None
                 d_g = None
-                if cfg.standoff.ground_range:
-                    h_agl, _src = altitude.height_above_ground_m(getattr(imu, "z_ned_m", None),
-                                                                 getattr(imu, "distance_bottom_m", None), tilt_rad(q))
-                    if float(box[1] + box[3]) < self.camera.height_px - 1.0:  # feet in the view
-                        d_g = ground_range_m(float(box[0] + 0.5 * box[2]), float(box[1] + box[3]), self.camera,
-                                             quat_to_rot(q), h_agl)
+                if cfg.standoff.ground_range and float(box[1] + box[3]) < self.camera.height_px - 1.0:  # feet in the view
+                    d_g = ground_range_m(float(box[0] + 0.5 * box[2]), float(box[1] + box[3]), self.camera,
+                                         R_frd_ned, height[0])
                 a_bar, sinfo = self.standoff.step(t_s, h_px, key, w_px, bound_scale=sc, range_ground_m=d_g)
                 info.update(sinfo)
                 # a fixed camera pitches with the push: bound it so the box stays in the view
@@ -306,7 +307,7 @@ class VisualController:
             f_d = law.desired_force_level(cfg.mass_kg, psi, a)
         else:
             f_d = law.desired_force(cfg.mass_kg, R_enu, a)
-        f_d = self._altitude_guard(f_d, imu, q, info)
+        f_d = self._altitude_guard(f_d, imu, height, info)
         f_lim = law.limit_force_tilt(f_d, math.radians(cfg.tilt_max_deg), mass_kg=cfg.mass_kg)
         # the forward (heading) acceleration actually commanded, for the box-free speed bound
         self.standoff.observe_accel(t_s, (math.cos(psi) * f_lim[0] + math.sin(psi) * f_lim[1]) / cfg.mass_kg)
