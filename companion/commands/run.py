@@ -106,6 +106,12 @@ class StopSignals:
         if self.phase == "flying" and self.app is not None:
             self.app.request_stop(self.name, t_s=self.t_s)
 
+    def exit_line(self, code: int) -> str:
+        """The last line of a stopped run (tests/stop_stress.py parses it: the signal's arrival on
+        this process's CLOCK_MONOTONIC)."""
+        return (f"exit {code}: {time.monotonic() - self.t_s:.3f} s after {self.name}"
+                f" (received at monotonic {self.t_s:.6f})")
+
     def _end_start_up(self) -> None:
         """A stop before the app exists: nothing is connected, armed or recording yet (the camera,
         if open, is a file descriptor the kernel closes), so the start-up is abandoned by ending
@@ -113,8 +119,7 @@ class StopSignals:
         write on ``sys.stderr``; ``logging``'s lock may be held by the code it interrupted)."""
         stamp = time.strftime("%Y-%m-%d %H:%M:%S")
         msg = (f"{stamp} INFO companion.run: {self.name} during start-up: not starting\n"
-               f"{stamp} INFO companion.run: exit 0: {time.monotonic() - self.t_s:.3f} s after {self.name}"
-               f" (received at monotonic {self.t_s:.6f})\n")
+               f"{stamp} INFO companion.run: {self.exit_line(0)}\n")
         try:
             os.write(2, msg.encode())
         except OSError:
@@ -133,8 +138,7 @@ def end_process(code: int, stop: StopSignals) -> None:
     exception", SIGABRT: pytorch#38228, CPython gh-87135) -- a failed unit and a core dump under
     systemd.  ``os._exit`` skips finalization; nothing of ours needs it."""
     if stop.t_s is not None:
-        log.info("exit %d: %.3f s after %s (received at monotonic %.6f)", code, time.monotonic() - stop.t_s,
-                 stop.name, stop.t_s)
+        log.info("%s", stop.exit_line(code))
     for h in logging.getLogger().handlers + log.handlers:
         try:
             h.flush()
@@ -175,7 +179,6 @@ def _start_and_fly(args: argparse.Namespace, stop: StopSignals) -> int:
         return 2
     from companion.pipeline import StartupError, build_app
 
-    camera = None
     try:
         camera = open_camera_source(profile.camera.source if args.camera is None else args.camera, profile.camera)
         app = build_app(profile, camera=camera, prompt=args.prompt, connect_url=args.connect, handle_signals=False)
