@@ -117,3 +117,52 @@ def test_a_prior_reading_layer_locates_again_when_the_prior_moved():
     assert len(con_priors) == len(seq_priors) + 1 and np.array_equal(con_priors[-1], seq_priors[-1])
     assert not np.array_equal(con_priors[0], con_priors[-1])
     assert seq.state == con.state and np.array_equal(seq.box_xywh_px, con.box_xywh_px)
+
+
+def _run_learned(cfg, cam, imgs, dets, box, pool, lead: bool, dcf):
+    """As _run, with ``lead``: a predict just past the frame's time BEFORE prepare (the real-time app,
+    whose IMU-rate predicts have usually passed a frame's capture time when it is processed)."""
+    trk = Tracker(cfg, cam, learned=dcf)
+    trk.select_box(box, dets[0], image_bgr=imgs[0])
+    out = []
+    for i in range(1, len(imgs)):
+        t = i / 30.0
+        if lead:
+            trk.predict(t + 0.002, np.array([0.01, 0.02, 0.05]))
+        if pool is not None:
+            pool.submit(trk.prepare, imgs[i], t).result()
+        if lead:
+            trk.predict(t + 0.01, np.array([0.0, 0.02, 0.05]))
+        if i == SKIPPED:
+            continue
+        est = trk.update(dets[i], image_bgr=imgs[i])
+        out.append((est.state, est.box_xywh_px.copy(), est.score, est.velocity_pxps.copy()))
+    return out
+
+
+@pytest.mark.skipif(not SOT.is_dir(), reason="../shared/data/sot not beside the checkout")
+@pytest.mark.parametrize("lead", [False, True], ids=["video", "real-time"])
+def test_the_learned_layers_early_look_is_used_and_changes_nothing(frames, lead):
+    """prepare() also runs the learned layer's window + backbone + response (DeepDcf.look); update
+    places it when its prior gives the same window.  Without predicts (video, eval, bench) and when
+    the state has passed the frame's time before prepare (real time), it is used on every frame --
+    one look per frame, none twice -- and the estimates are the plain update's, bit for bit."""
+    from companion.tracking.learned import DeepDcf
+
+    class Counting(DeepDcf):
+        looks = 0
+
+        def look(self, image_bgr, prior_box):
+            self.looks += 1
+            return super().look(image_bgr, prior_box)
+
+    prof, imgs, dets, box = frames
+    cam = PinholeCamera.from_config(prof.camera)
+    seq_dcf, con_dcf = Counting(), Counting()
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        seq = _run_learned(prof.tracker, cam, imgs, dets, box, None, lead, seq_dcf)
+        con = _run_learned(prof.tracker, cam, imgs, dets, box, pool, lead, con_dcf)
+    n = SKIPPED - 1  # CSRT saw the prepared-but-never-updated frame: it differs after it
+    for (s0, b0, c0, v0), (s1, b1, c1, v1) in zip(seq[:n], con[:n]):
+        assert s0 == s1 and np.array_equal(b0, b1) and c0 == c1 and np.array_equal(v0, v1)
+    assert seq_dcf.looks == len(seq) and con_dcf.looks == len(imgs) - 1  # the skipped frame was prepared

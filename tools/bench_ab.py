@@ -13,7 +13,8 @@ first 60 frames of ``shared/data/sot/person11`` resized to 960x544 (the tracker 
 annotated box, restarted at each pass), embedded detector of the ``indoor`` profile.  The parent
 tells the workers in turn (A, B, A, B ...) to run ``--chunk`` frames, so a load spike from other
 jobs hits both alike; per tree: median / p90 / min wall ms per frame, fps at the median, and the
-median process CPU ms per frame (all threads).  A worker applies its tree's
+median process CPU ms per frame (all threads), and the median thread CPU of ``prepare`` (the helper
+thread, overlapped with the detector) and of ``update`` (after the detector: the serial tail).  A worker applies its tree's
 ``companion.runtime.configure_runtime`` when the tree has one (the product as installed).
 A benchmark, not a test: read the ratio, not the absolute numbers, on a shared machine.
 """
@@ -68,6 +69,11 @@ def _worker() -> int:
     pool = ThreadPoolExecutor(max_workers=1) if prepare is not None else None
     state = {"i": len(imgs)}
 
+    def timed_prepare(image, t_s):
+        c = time.thread_time()
+        prepare(image, t_s)
+        return time.thread_time() - c
+
     def frame():
         i = state["i"]
         if i >= len(imgs):  # (re)start on the annotated box of frame 0
@@ -78,12 +84,13 @@ def _worker() -> int:
         fr = Frame(t_s=i / 30.0, seq=i, image_bgr=imgs[i])
         w0, c0 = time.perf_counter(), time.process_time()
         mask = trk.mask_box()
-        fut = pool.submit(prepare, fr.image_bgr, fr.t_s) if pool is not None and mask is not None else None
+        fut = pool.submit(timed_prepare, fr.image_bgr, fr.t_s) if pool is not None and mask is not None else None
         d = perc.process(fr, mask)
-        if fut is not None:
-            fut.result()
+        p_cpu = fut.result() if fut is not None else 0.0
+        u0 = time.thread_time()
         trk.update(d, image_bgr=fr.image_bgr)
-        return time.perf_counter() - w0, time.process_time() - c0
+        u_cpu = time.thread_time() - u0
+        return time.perf_counter() - w0, time.process_time() - c0, p_cpu, u_cpu
 
     for _ in range(10):  # warm-up
         frame()
@@ -93,14 +100,16 @@ def _worker() -> int:
         if n <= 0:
             break
         out = [frame() for _ in range(n)]
-        print(json.dumps({"wall": [o[0] for o in out], "cpu": [o[1] for o in out]}), flush=True)
+        print(json.dumps({"wall": [o[0] for o in out], "cpu": [o[1] for o in out], "prep": [o[2] for o in out],
+                          "upd": [o[3] for o in out]}), flush=True)
     return 0
 
 
-def _stats(ws: list[float], cs: list[float]) -> dict:
-    ws, cs = sorted(ws), sorted(cs)
+def _stats(ws: list[float], cs: list[float], ps: list[float], us: list[float]) -> dict:
+    ws, cs, ps, us = sorted(ws), sorted(cs), sorted(ps), sorted(us)
     med = ws[len(ws) // 2]
-    return {"frames": len(ws), "median_ms": round(1000 * med, 2), "p90_ms": round(1000 * ws[int(0.9 * (len(ws) - 1))], 2),
+    return {"prepare_cpu_median_ms": round(1000 * ps[len(ps) // 2], 2),
+            "update_cpu_median_ms": round(1000 * us[len(us) // 2], 2), "frames": len(ws), "median_ms": round(1000 * med, 2), "p90_ms": round(1000 * ws[int(0.9 * (len(ws) - 1))], 2),
             "min_ms": round(1000 * ws[0], 2), "fps_median": round(1.0 / med, 1),
             "cpu_median_ms": round(1000 * cs[len(cs) // 2], 2)}
 
@@ -135,6 +144,8 @@ def main(argv=None) -> int:
     info = {n: json.loads(w.stdout.readline()) for n, w in workers.items()}
     ws = {n: [] for n in workers}
     cs = {n: [] for n in workers}
+    ps = {n: [] for n in workers}
+    us = {n: [] for n in workers}
     load0 = os.getloadavg()
     try:
         for r in range(args.rounds):
@@ -146,6 +157,8 @@ def main(argv=None) -> int:
                 res = json.loads(w.stdout.readline())
                 ws[n] += res["wall"]
                 cs[n] += res["cpu"]
+                ps[n] += res["prep"]
+                us[n] += res["upd"]
     finally:
         for w in workers.values():
             try:
@@ -155,7 +168,7 @@ def main(argv=None) -> int:
                 pass
             w.wait(timeout=30)
     out = {"loadavg_start": list(load0), "loadavg_end": list(os.getloadavg()), "chunk": args.chunk,
-           "rounds": args.rounds, "trees": {n: {"spec": s, "runtime": info[n].get("runtime"), **_stats(ws[n], cs[n])}
+           "rounds": args.rounds, "trees": {n: {"spec": s, "runtime": info[n].get("runtime"), **_stats(ws[n], cs[n], ps[n], us[n])}
                                             for n, s in zip(workers, args.tree)}}
     names = list(workers)
     if len(names) >= 2:

@@ -104,13 +104,32 @@ class _Backbone:
             return torch.cat(out, dim=1).contiguous().numpy()
 
 
-def window_of(image_bgr: np.ndarray, centre_xy, side_px: float, out_px: int = SIDE_PX) -> np.ndarray:
-    """The square window of side ``side_px`` centred at ``centre_xy`` resized to ``out_px``."""
+def window_warp(centre_xy, side_px: float, out_px: int = SIDE_PX) -> tuple[np.ndarray, int]:
+    """(float32 2x3 image -> window matrix, interpolation) of :func:`window_of`: the window's pixels
+    are a function of these two and the image only."""
     k = out_px / max(side_px, 1e-6)
     cx, cy = centre_xy
     M = np.array([[k, 0, out_px / 2 - k * cx], [0, k, out_px / 2 - k * cy]], np.float32)
-    interp = cv2.INTER_AREA if k < 1 else cv2.INTER_LINEAR
+    return M, (cv2.INTER_AREA if k < 1 else cv2.INTER_LINEAR)
+
+
+def window_of(image_bgr: np.ndarray, centre_xy, side_px: float, out_px: int = SIDE_PX) -> np.ndarray:
+    """The square window of side ``side_px`` centred at ``centre_xy`` resized to ``out_px``."""
+    M, interp = window_warp(centre_xy, side_px, out_px)
     return cv2.warpAffine(image_bgr, M, (out_px, out_px), flags=interp, borderMode=cv2.BORDER_REPLICATE)
+
+
+@dataclass
+class DcfLook:
+    """:meth:`DeepDcf.look`'s result: the filter's response to one window, not yet placed in the
+    image.  ``key``: the window's warp and interpolation and the filter's identity and frame count
+    -- a prior with the same key sees the same pixels through the same filter."""
+
+    key: tuple
+    zf: np.ndarray
+    response: np.ndarray
+    peak: tuple[float, float, float]
+    psr: float
 
 
 class DeepDcf:
@@ -150,18 +169,36 @@ class DeepDcf:
         self.filter.learn(x)
         self._last = None
 
-    def locate(self, image_bgr, prior_box) -> DcfResult:
+    def _window(self, prior_box):
         b = np.asarray(prior_box, float)
         side = self._side(b)
         c = (b[0] + b[2] / 2, b[1] + b[3] / 2)
-        x = self._extract(image_bgr, c, side)
-        r = self.filter.respond(x)
-        dy, dx, v = peak_subcell(r)
+        M, interp = window_warp(c, side)
+        return b, side, c, (M.tobytes(), interp, id(self.filter), self.filter.frames)
+
+    def look(self, image_bgr, prior_box) -> DcfLook:
+        """The expensive half of :meth:`locate` (window, backbone, filter response), which changes
+        no state: ``Tracker.prepare`` runs it while the detector runs, :meth:`place` finishes it."""
+        _b, side, c, key = self._window(prior_box)
+        r = self.filter.respond(self._extract(image_bgr, c, side))
+        return DcfLook(key=key, zf=self.filter.last_zf, response=r, peak=peak_subcell(r), psr=psr(r))
+
+    def place(self, look: DcfLook | None, prior_box) -> DcfResult | None:
+        """:meth:`locate`'s result from ``look`` when ``prior_box`` gives the same window (``look.key``),
+        else None: the box at the peak in ``prior_box``'s own centre and cell size, exactly what
+        :meth:`locate` returns for it; keeps the window's spectrum for the next :meth:`learn`."""
+        b, side, c, key = self._window(prior_box)
+        if look is None or look.key != key:
+            return None
+        dy, dx, v = look.peak
         cell = side / self.cells
         nc = (c[0] + dx * cell, c[1] + dy * cell)
-        self._last = (self.filter.last_zf, c, cell)
-        return DcfResult(box=np.array([nc[0] - b[2] / 2, nc[1] - b[3] / 2, b[2], b[3]]), peak=v, psr=psr(r),
-                         response=r, centre_xy=c, cell_px=cell)
+        self._last = (look.zf, c, cell)
+        return DcfResult(box=np.array([nc[0] - b[2] / 2, nc[1] - b[3] / 2, b[2], b[3]]), peak=v, psr=look.psr,
+                         response=look.response, centre_xy=c, cell_px=cell)
+
+    def locate(self, image_bgr, prior_box) -> DcfResult:
+        return self.place(self.look(image_bgr, prior_box), prior_box)
 
     def learn(self, box) -> None:
         """Train on the last located window with the label at ``box``'s centre (shifted label)."""

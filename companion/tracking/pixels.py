@@ -1,20 +1,24 @@
 """Phase 2 of :meth:`companion.tracking.tracker.Tracker.update` -- the pixel layers' work -- and
-:meth:`PixelPhase.prepare`, which starts the template layer's part early (a mixin of ``Tracker``).
+:meth:`PixelPhase.prepare`, which starts it early (a mixin of ``Tracker``).
 
-The template layer's work on a frame (its deferred learn of the previous frame's box, then its
-locate in this frame) does not need this frame's detections, so the app runs
-``prepare(image, t_s)`` in a helper thread WHILE the detector runs on the frame, and
-``update(detections, image)`` with the same image object takes the result.  The learned layer's
-work stays in ``update`` (the calling thread, once the detector is done): the two longest parts of
-a frame -- the detector's backbone passes + the learned layer, and the template layer (CSRT) --
-then run side by side on two cores.
+The pixel layers' work on a frame (their deferred learn of the previous frame's box, then the
+template layer's locate and the learned layer's look at its window) does not need this frame's
+detections, so the app runs ``prepare(image, t_s)`` in a helper thread WHILE the detector runs on
+the frame, and ``update(detections, image)`` with the same image object takes the result: the
+detector's backbone passes and proposals, the template layer (CSRT) and the learned layer's
+backbone pass then run side by side on two cores instead of the learned layer running after the
+detector.
 
 ``update`` returns exactly what it returns without ``prepare``: the template's flag is the one
-taken before its learn (as a plain update takes it), its prior is re-read at ``update`` (predicts
-run meanwhile) and a layer that reads its prior (NCC, whose locate is pure) locates again when that
+taken before its learn (as a plain update takes it), the priors are re-read at ``update`` (predicts
+run meanwhile); a layer that reads its prior (NCC, whose locate is pure) locates again when that
 prior moved; a layer whose locate ignores the prior (``prior_free``: CSRT, NanoTrack, whose update
-moves their own state) never locates twice.  A prepared frame whose update never comes (a failed
-detection) only means the template layer has seen one frame more.
+moves their own state) never locates twice; the learned layer's look is used only when update's
+prior gives the very same window (:meth:`DeepDcf.place`), else it looks again.  Predicts that have
+not yet reached the frame's time when ``prepare`` runs will move the learned layer's prior (the
+velocity extrapolation becomes the integrated gyro motion), so ``prepare`` leaves the look to
+``update`` then.  A prepared frame whose update never comes (a failed detection) only means the
+template layer has seen one frame more.
 """
 
 from __future__ import annotations
@@ -52,40 +56,55 @@ class PixelPhase:
         kept = np.array(image_bgr, copy=True)  # kept for the deferred learn: the camera may reuse its buffer
         return (kept, *self.refiner.locate(kept, snap.prior))
 
-    def _learned_pixels(self, image_bgr, snap: PixelSnapshot, pending):
+    def _learned_pixels(self, image_bgr, snap: PixelSnapshot, pending, look=None):
         """The learned layer learns the previous frame's box (on the features it kept from that
-        frame's window), then locates.  -> its result or None."""
+        frame's window), then locates (from prepare()'s ``look`` when it saw the same window).
+        -> its result or None."""
         if pending is not None and self.learned is not None:
             self.learned.learn(pending[2])
-        return self.learned.locate(image_bgr, snap.dcf_prior) if snap.use_dcf else None
+        if not snap.use_dcf:
+            return None
+        res = self.learned.place(look, snap.dcf_prior) if look is not None else None
+        return res if res is not None else self.learned.locate(image_bgr, snap.dcf_prior)
+
+    def _look_early(self, t_s: float) -> bool:
+        """Under the state lock: whether update's learned-layer prior will be prepare's.  Not when
+        predicts with rates are still to reach the frame's time (they replace the velocity
+        extrapolation by the gyro-driven motion): a look now would be done twice."""
+        return not (self._gyro_seen and self._t is not None and self._t < t_s)
 
     def prepare(self, image_bgr, t_s: float) -> None:
         """Optional, before ``update(detections, image_bgr)`` with the SAME image object (frame time
-        ``t_s``), from another thread while the detector runs: the template layer's work, now.
-        A no-op when idle or without a template layer."""
-        if image_bgr is None or self.refiner is None:
+        ``t_s``), from another thread while the detector runs: the pixel layers' work, now.
+        A no-op when idle or without pixel layers."""
+        if image_bgr is None or (self.refiner is None and self.learned is None):
             return
         with self._pix_lock:
             with self._lock:
                 if self.state == TrackState.IDLE:
                     return
                 snap = self._snapshot(float(t_s), image_bgr)
+                early = self._look_early(float(t_s))
             pending = self._take_pending(snap.gen)
-            if pending is not None:  # the learned layer still learns it (in update); the template did
-                self._pending_learn = (pending[0], None, pending[2])
-            self._prepared = (image_bgr, snap, self._template_pixels(image_bgr, snap, pending))
+            kept, tmpl_box, tmpl_conf = self._template_pixels(image_bgr, snap, pending)
+            look = None
+            if pending is not None and self.learned is not None:
+                self.learned.learn(pending[2])  # both layers learnt it: nothing is left pending
+            if snap.use_dcf and early:
+                look = self.learned.look(kept, snap.dcf_prior)
+            self._prepared = (image_bgr, snap, (kept, tmpl_box, tmpl_conf), look)
 
     def _pixel_phase(self, image_bgr, snap: PixelSnapshot):
-        """Phase 2 for ``update``: the template's part from prepare() when it ran on this image,
-        else now; then the learned layer's.  -> (kept image, template box, confidence, learned
-        result, the snapshot in force)."""
+        """Phase 2 for ``update``: the pixel layers' part from prepare() when it ran on this image,
+        else now.  -> (kept image, template box, confidence, learned result, the snapshot in force)."""
         prep, self._prepared = self._prepared, None
         pending = self._take_pending(snap.gen)
+        look = None
         if prep is None or prep[0] is not image_bgr or prep[1].gen != snap.gen:
             kept, tmpl_box, tmpl_conf = self._template_pixels(image_bgr, snap, pending)
         else:
-            early, (kept, tmpl_box, tmpl_conf) = prep[1], prep[2]
+            early, (kept, tmpl_box, tmpl_conf), look = prep[1], prep[2], prep[3]
             if early.use_tmpl and not getattr(self.refiner, "prior_free", False) and not _same(early.prior, snap.prior):
                 tmpl_box, tmpl_conf = self.refiner.locate(kept, snap.prior)
             snap = snap._replace(use_tmpl=early.use_tmpl)
-        return kept, tmpl_box, tmpl_conf, self._learned_pixels(kept, snap, pending), snap
+        return kept, tmpl_box, tmpl_conf, self._learned_pixels(kept, snap, pending, look), snap
