@@ -16,7 +16,11 @@ on an integer nanosecond grid so that no rounding reorders them:
   then); its detections reach the tracker ``latency`` later -- ``sim.perception_latency_s``
   (default: one camera period), or with ``latency="measured"`` the wall time this host spent on
   that frame divided by ``sim.compute_speedup``.  One perception worker, as on the drone: a frame
-  that arrives while it is busy waits, and a newer one replaces it (counted in ``frames_dropped``);
+  that arrives while it is busy waits, and a newer one replaces it (counted in ``frames_dropped``).
+  With the modelled latency the detection itself runs in a worker thread from the camera instant
+  to its delivery (nothing reads it before), so the host renders the next frame and steps the
+  physics and the control loop meanwhile; its result does not depend on when it runs (the
+  tracker's prepare() is exact whatever the predicts do meanwhile), so the flight is the same;
 * control, every ``1 / controller.rate_hz``: the app's tick (IMU -> predict -> flight core ->
   setpoint into the emulation); its requests (OFFBOARD, arm, offboard stop) are answered by the
   emulation and reach the core at the next tick.
@@ -32,6 +36,7 @@ import heapq
 import json
 import sys
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 from companion.app import core as C
@@ -133,7 +138,8 @@ class LockstepFlight:
         self.speedup = float(s.compute_speedup)
         self.max_age_s = prof.safety.command_max_age_s
         # perception worker
-        self._deliveries: list = []  # heap of (t_ns, order, frame, dets)
+        self._deliveries: list = []  # heap of (t_ns, order, frame, dets or the Future of them)
+        self._detect_pool = None  # the modelled-latency detections' thread (started on the first frame)
         self._busy = False
         self._waiting = None
         self._order = 0
@@ -144,14 +150,22 @@ class LockstepFlight:
         self._finished = False
 
     # ------------------------------------------------------------------ perception
-    def _start_perception(self, frame, t_ns: int) -> None:
-        stage = self.app.stage
-        mask = stage.capture(frame)
+    def _detect(self, frame, mask):
         t0 = time.perf_counter()
-        dets = stage.detect(frame, mask)
-        wall = time.perf_counter() - t0
-        self.detect_wall_s.append(wall)
-        lat = wall / self.speedup if self.latency == "measured" else self.latency_model_s
+        dets = self.app.stage.detect(frame, mask)
+        self.detect_wall_s.append(time.perf_counter() - t0)
+        return dets
+
+    def _start_perception(self, frame, t_ns: int) -> None:
+        mask = self.app.stage.capture(frame)  # at the camera instant, as before
+        if self.latency == "measured":  # the delivery time is this detection's wall time: wait for it
+            dets = self._detect(frame, mask)
+            lat = self.detect_wall_s[-1] / self.speedup
+        else:  # delivered latency_model_s later whatever the host does: detect meanwhile
+            if self._detect_pool is None:
+                self._detect_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lockstep-detect")
+            dets = self._detect_pool.submit(self._detect, frame, mask)
+            lat = self.latency_model_s
         self.modelled_latency_s.append(lat)
         self._busy = True
         self._order += 1
@@ -159,6 +173,8 @@ class LockstepFlight:
 
     def _deliver(self, t_ns: int) -> None:
         _t, _o, frame, dets = heapq.heappop(self._deliveries)
+        if isinstance(dets, Future):
+            dets = dets.result()  # stage.detect never raises (errors are counted)
         if dets is not None:
             self.app.stage.deliver(frame, dets)
         self._busy = False
@@ -289,6 +305,7 @@ class LockstepFlight:
                     self._progress(t, time.perf_counter() - wall0)
             self._shutdown(clock.now())
         finally:
+            self._join_detections()  # (again: a flight that raised)
             self.px4_log({"kind": "stop", "t_s": clock.now()})
             self.px4_log.close()
             self.truth_log.close()
@@ -311,8 +328,19 @@ class LockstepFlight:
                 res = self.link.stop_offboard(r.timeout_s)
                 app.handle(C.HoldResult(res.ok, res.reason, r.purpose))
         self.link.close()
+        self._join_detections()
         app.stage.close()  # the tracker's pixel helper thread, if the flight started it
         app.apply(app.core.finish(reason))
+
+    def _join_detections(self) -> None:
+        """The detection still in flight when the flight ends finishes (undelivered) before the
+        perception stage closes."""
+        for _t, _o, _f, dets in self._deliveries:
+            if isinstance(dets, Future):
+                dets.result()
+        if self._detect_pool is not None:
+            self._detect_pool.shutdown(wait=True)
+            self._detect_pool = None
 
     def _report(self, wall_s: float) -> dict:
         import numpy as np

@@ -46,7 +46,7 @@ class RenderedCamera:
         if self.pixels:
             res = self.renderer.render(t_world, pos_ned, R_frd_to_ned, omega_frd, seq=seq)
             img, truth, in_img, vis = res.image_bgr, res.truth_box_xywh_px, res.in_image_box_xywh_px, res.visible_fraction
-            self._hash.update(np.ascontiguousarray(img).tobytes())
+            self._hash.update(np.ascontiguousarray(img))  # the buffer itself: no 1.5 MB copy per frame
             self.rendered += 1
         else:
             truth, in_img, vis = self.renderer.target_truth(t_world, pos_ned, R_frd_to_ned)
