@@ -20,6 +20,7 @@ from pathlib import Path
 ALL_TRACKERS = "companion,csrt,kcf,mil,medianflow,nanotrack"
 TEMPLATE_OFF = {"tracker.lambda_template": 0.0, "tracker.template_carry": False}
 LEARNED_OFF = {"tracker.lambda_dcf": 0.0}
+COLOUR_OFF = {"tracker.colour_ratio_min": 0.0}
 PAPER_WEIGHTS = ((3, 0, 0), (3, 3, 0), (3, 0, 4), (3, 3, 4))
 
 
@@ -32,7 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "centre (click; row companion-click); ablation rows use the first")
     p.add_argument("--ablation", action="store_true",
                    help="also rerun companion with (λ_IOU, λ_EKF, λ_MAP) = (3,0,0) (3,3,0) (3,0,4) (3,3,4) (the paper: "
-                        "template and learned layers off), the template layer off, the learned layer off, and the detector cap")
+                        "template, learned and colour layers off), the template layer off, the learned layer off, the colour layer "
+                        "off (when the profile has it), and the detector cap")
     p.add_argument("--detector-cap", action="store_true", help="also run companion with the annotated box among the proposals")
     p.add_argument("--nanotrack-dir", metavar="DIR", help="folder with NanoTrack's backbone and head ONNX files")
     p.add_argument("--profile", default="indoor", help="profile name or file (tracker + perception settings)")
@@ -105,7 +107,8 @@ def parse_inits(text: str) -> list[str]:
     return inits
 
 
-def build_specs(trackers: list[str], ablation: bool, cap: bool, base_weights=None, inits=("box",), learned=False):
+def build_specs(trackers: list[str], ablation: bool, cap: bool, base_weights=None, inits=("box",), learned=False,
+                colour=False):
     from companion.eval.runner import TrackerSpec
 
     specs = []
@@ -119,7 +122,7 @@ def build_specs(trackers: list[str], ablation: bool, cap: bool, base_weights=Non
         for li, le, lm in PAPER_WEIGHTS:
             # the row's lambda_ekf holds on gyro-less video too (not the profile's lambda_ekf_no_gyro)
             o = {"tracker.lambda_iou": float(li), "tracker.lambda_ekf": float(le), "tracker.lambda_map": float(lm),
-                 "tracker.lambda_ekf_no_gyro": float(le), **TEMPLATE_OFF, **LEARNED_OFF}
+                 "tracker.lambda_ekf_no_gyro": float(le), **TEMPLATE_OFF, **LEARNED_OFF, **COLOUR_OFF}
             specs.append(TrackerSpec(f"companion({li},{le},{lm})", "companion", o, init=first))
         # (3,3,4) with both extra layers off is the paper's tracker for the shipped weights; each
         # extra layer also gets a run without it (the other one on)
@@ -127,6 +130,8 @@ def build_specs(trackers: list[str], ablation: bool, cap: bool, base_weights=Non
             specs.append(TrackerSpec("companion-template", "companion", dict(TEMPLATE_OFF), init=first))
         if learned:
             specs.append(TrackerSpec("companion-learned", "companion", dict(LEARNED_OFF), init=first))
+        if colour:
+            specs.append(TrackerSpec("companion-colour", "companion", dict(COLOUR_OFF), init=first))
     if ablation or cap:
         specs.append(TrackerSpec("companion+cap", "companion", {}, inject_truth=True, init=first))
     return specs
@@ -179,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
         notes.append("nanotrack skipped: no --nanotrack-dir")
     t = base.tracker
     specs = build_specs(names, args.ablation, args.detector_cap, (t.lambda_iou, t.lambda_ekf, t.lambda_map), inits,
-                        learned=t.lambda_dcf > 0)
+                        learned=t.lambda_dcf > 0, colour=t.colour_ratio_min > 0)
     peers = {}
     for sp in specs:
         if sp.kind != "companion":

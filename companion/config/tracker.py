@@ -57,6 +57,11 @@ class TrackerConfig(_Section):
     # is TRACKING only when it sees the target where the box is (else COASTING).  lambda_dcf = 0: off.
     lambda_dcf: NonNeg = 0.0
     dcf_psr_min: NonNeg = 10.0
+    # Beyond the paper: the colour identity layer (companion/tracking/colour.py).  A box is TRACKING
+    # only when the hue-saturation histogram of its inner part matches the start box's at least
+    # colour_ratio_min times as well as the tracked frames so far did on average; else it is an
+    # unconfirmed box (COASTING: the estimate follows it, no layer learns it).  0 = off.
+    colour_ratio_min: Unit = 0.0
     # lambda_ekf when the tracker has had no gyro (None = lambda_ekf): on video without rate input
     # the constant-velocity prediction alone is a weak cue (companion eval --ablation shows it).
     lambda_ekf_no_gyro: NonNeg | None = None

@@ -27,14 +27,16 @@ def write_summary(path: Path, summary: dict, notes: list[str]) -> None:
     abl = [t for t in trackers if t.startswith("companion(")]
     if abl:
         lines += ["", "## Ablation (Table II style: Tracked % / success AUC, mean over sequences)", "",
-                  "| (λ_IOU, λ_EKF, λ_MAP) | template | learned | Tracked % | Overlap % | AUC | P@20 | false_tracking | "
-                  "lost_recall |", "|---|---|---|---|---|---|---|---|---|"]
-        rows = ("companion-template", "companion-learned", "companion", "companion-click", "companion+cap")
+                  "| (λ_IOU, λ_EKF, λ_MAP) | template | learned | colour | Tracked % | Overlap % | AUC | P@20 | "
+                  "false_tracking | lost_recall |", "|---|---|---|---|---|---|---|---|---|---|"]
+        rows = ("companion-template", "companion-learned", "companion-colour", "companion", "companion-click",
+                "companion+cap")
         for t in abl + [x for x in rows if x in mean]:
             m = mean[t]
             tmpl = "off" if t.startswith("companion(") or t == "companion-template" else "on (profile)"
             lrn = "off" if t.startswith("companion(") or t == "companion-learned" else "on (profile)"
-            lines.append(f"| {t} | {tmpl} | {lrn} | {100 * m['tracked']:.0f} | {100 * m['overlap']:.0f} | "
+            col = "off" if t.startswith("companion(") or t == "companion-colour" else "on (profile)"
+            lines.append(f"| {t} | {tmpl} | {lrn} | {col} | {100 * m['tracked']:.0f} | {100 * m['overlap']:.0f} | "
                          f"{m['success_auc']:.3f} | {m['precision_20px']:.3f} | {_fmt(m.get('false_tracking'))} | "
                          f"{_fmt(m.get('lost_recall'))} |")
     path.write_text("\n".join(lines) + "\n")

@@ -42,6 +42,7 @@ from companion.frames import PinholeCamera
 from companion.messages import Detections, TargetEstimate, TrackState
 from companion.tracking.choice import Choice
 from companion.tracking.click import click_start
+from companion.tracking.colour import ColourIdentity
 from companion.tracking.ekf import BoxEkf
 from companion.tracking.memory import AppearanceMemory
 from companion.tracking.pixels import PixelPhase, PixelSnapshot
@@ -82,6 +83,8 @@ class Tracker(Choice, PixelPhase):
 
                 learned = DeepDcf()
         self.learned = learned  # the learned-online layer (DeepDcf) or None
+        ratio = float(getattr(cfg, "colour_ratio_min", 0.0))
+        self.colour = ColourIdentity(ratio) if ratio > 0 else None  # the colour identity layer or None
         self._lock = threading.Lock()  # the filter state: held for sub-ms sections only
         # Called under the state lock at the instant each call takes effect, as
         # ``call_hook(op, estimate, **args)``: a recorder sees the calls in the order in which they
@@ -138,6 +141,10 @@ class Tracker(Choice, PixelPhase):
     def _start_refiner(self, image, box, gen: int) -> None:
         """Outside the state lock, under ``_pix_lock``: the template layer's (slow) initialisation."""
         self._pending_learn = None
+        if self.colour is not None:
+            self.colour.reset()
+            if image is not None and box is not None and gen == self._gen:
+                self.colour.start(image, box)
         if self.learned is not None:
             self.learned.reset()  # never locate with the previous target's model
             if image is not None and box is not None and gen == self._gen:
@@ -290,7 +297,7 @@ class Tracker(Choice, PixelPhase):
                 if gen != self._gen or self.state == TrackState.IDLE:
                     est = self._estimate(t)  # released / re-selected meanwhile: drop this frame
                 else:
-                    est, learn_box = self._commit(detections, t, tmpl_box, tmpl_conf, use_tmpl, dcf_res)
+                    est, learn_box = self._commit(detections, t, tmpl_box, tmpl_conf, use_tmpl, dcf_res, image_bgr)
                     if learn_box is not None:  # learnt at the start of the next update (or never, on a reset)
                         self._pending_learn = (gen, image_bgr if use_tmpl else None, learn_box,
                                                est.state == TrackState.TRACKING)
@@ -320,7 +327,8 @@ class Tracker(Choice, PixelPhase):
             dcf_prior[:2] = p[:2] - self._motion_since(t) + self.ekf.velocity * ahead + p[2:] / 2 - prior[2:] / 2
         return PixelSnapshot(self._gen, use_tmpl, use_dcf, prior, dcf_prior)
 
-    def _commit(self, detections: Detections, t: float, tmpl_box, tmpl_conf: float, use_tmpl: bool, dcf_res=None):
+    def _commit(self, detections: Detections, t: float, tmpl_box, tmpl_conf: float, use_tmpl: bool, dcf_res=None,
+                image_bgr=None):
         """Under the state lock: score, choose, fuse; returns (estimate, box for the layers to learn)."""
         cfg = self.cfg
         self._advance(t, self._gyro)
@@ -355,8 +363,13 @@ class Tracker(Choice, PixelPhase):
                                                                           tmpl_conf, use_tmpl)
         else:
             chosen, best, from_proposal = self._choose(boxes, s, terms, t, tmpl_box, tmpl_conf, use_tmpl)
+        coeff = None
+        if chosen is not None and confirmed and self.colour is not None:
+            # the colour identity layer vetoes a box whose colours are not the target's (the layers
+            # that follow it drift together onto a look-alike; a veto is an unconfirmed box)
+            confirmed, coeff = self.colour.check(image_bgr, chosen)
         if chosen is not None and not confirmed:
-            # a box the learned layer does not confirm: the estimate follows it, the state says COASTING
+            # a box the learned or the colour layer does not confirm: the estimate follows it, the state says COASTING
             # (no measurement, no appearance or filter learning, the coast timeout runs on)
             z = chosen.copy()
             z[:2] += lag
@@ -384,6 +397,8 @@ class Tracker(Choice, PixelPhase):
         if detections.target_feature is not None and mb is not None and iou_one_to_many(chosen, mb)[0] >= 0.3:
             feat = detections.target_feature
         self.memory.update(feat)
+        if self.colour is not None:
+            self.colour.learn(coeff)
         self._last_box = chosen
         self._measured = chosen.copy()
         self._t_update = t

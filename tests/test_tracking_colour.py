@@ -1,0 +1,84 @@
+"""The colour identity layer (issue 13, honest state): its histogram and coefficient, and the
+tracker reporting a look-alike of other colours as COASTING (an unconfirmed box), not TRACKING."""
+
+import numpy as np
+
+from companion.config import TrackerConfig
+from companion.messages import Detections, TrackState
+from companion.tracking import Tracker
+from companion.tracking.colour import ColourIdentity, colour_hist, similarity
+
+BG = (60, 140, 60)  # green field
+RED, BLUE = (30, 30, 200), (200, 60, 20)  # BGR
+
+
+def _img(box=None, colour=RED, size=(360, 480)):
+    img = np.zeros((*size, 3), np.uint8)
+    img[:] = BG
+    if box is not None:
+        x, y, w, h = (int(v) for v in box)
+        img[y:y + h, x:x + w] = colour
+        img[y + h // 3:y + h // 2, x:x + w] = (20, 20, 20)  # a dark band: two colours in the target
+    return img
+
+
+def _dets(k, boxes):
+    b = np.asarray(boxes, np.float32).reshape(-1, 4)
+    return Detections(t_s=k / 10, frame_seq=k, image_size_wh_px=(480, 360), boxes_xywh_px=b,
+                      scores=np.ones(len(b), np.float32))
+
+
+def test_histogram_and_coefficient():
+    box = np.array([100.0, 100.0, 40.0, 60.0])
+    a = colour_hist(_img(box), box)
+    assert a is not None and abs(a.sum() - 1) < 1e-6
+    assert similarity(a, colour_hist(_img(box + [30, 10, 0, 0]), box + [30, 10, 0, 0])) > 0.99  # moved: same
+    assert similarity(a, colour_hist(_img(box, BLUE), box)) < 0.6  # other colours
+    big = np.array([10.0, 10.0, 400.0, 300.0])  # sampled on a grid: the same answer for a large box
+    assert similarity(colour_hist(_img(big), big), a) > 0.95
+    for bad in (None, [np.nan, 0, 10, 10], [0, 0, 0, 10], [1000, 1000, 20, 20]):
+        assert colour_hist(_img(box), bad) is None
+    assert colour_hist(None, box) is None
+
+
+def test_level_is_relative_to_the_tracked_frames():
+    box = np.array([100.0, 100.0, 40.0, 60.0])
+    c = ColourIdentity(0.6)
+    assert c.check(_img(box), box) == (True, None)  # no model yet: no evidence
+    c.start(_img(box), box)
+    ok, k = c.check(_img(box), box)
+    assert ok and k > 0.99
+    c.learn(k)
+    assert not c.check(_img(box, BLUE), box)[0]
+    assert c.check(_img(box + [5, 0, 0, 0]), box)[0]
+
+
+def _run(swap_colour, cfg):
+    tr = Tracker(cfg, None, refiner=None, learned=None)
+    box = lambda k: np.array([100.0 + 4 * k, 150.0, 40.0, 60.0])  # noqa: E731
+    tr.select_box(box(0), _dets(0, [box(0)]), image_bgr=_img(box(0)))
+    states = []
+    for k in range(1, 16):  # from frame 8 another object (swap_colour) stands where the target was
+        colour = RED if k < 8 else swap_colour
+        states.append(tr.update(_dets(k, [box(k)]), image_bgr=_img(box(k), colour)).state)
+    return states
+
+
+def test_a_look_alike_of_other_colours_is_coasting_not_tracking():
+    """Every geometric layer agrees on the swapped object (same box, same motion): only its colours
+    tell.  With the colour layer it is reported COASTING (and the estimate still follows it); the
+    same colours stay TRACKING; without the layer the swap is TRACKING throughout."""
+    on = TrackerConfig(colour_ratio_min=0.6)
+    states = _run(BLUE, on)
+    assert all(s == TrackState.TRACKING for s in states[:7]), states
+    assert TrackState.TRACKING not in states[7:], states
+    assert all(s == TrackState.TRACKING for s in _run(RED, on)), "the target itself must stay TRACKING"
+    assert all(s == TrackState.TRACKING for s in _run(BLUE, TrackerConfig())), "0 = off"
+
+
+def test_no_image_no_colour_veto():
+    tr = Tracker(TrackerConfig(colour_ratio_min=0.9), None, refiner=None, learned=None)
+    b = np.array([100.0, 150.0, 40.0, 60.0])
+    tr.select_box(b, _dets(0, [b]))
+    assert tr.colour is not None and tr.colour.model is None
+    assert tr.update(_dets(1, [b + [4, 0, 0, 0]])).state == TrackState.TRACKING
