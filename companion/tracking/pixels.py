@@ -5,9 +5,9 @@ The pixel layers' work on a frame (their deferred learn of the previous frame's 
 template layer's locate and the learned layer's look at its window) does not need this frame's
 detections, so the app runs ``prepare(image, t_s)`` in a helper thread WHILE the detector runs on
 the frame, and ``update(detections, image)`` with the same image object takes the result: the
-detector's backbone passes and proposals, the template layer (CSRT) and the learned layer's
-backbone pass then run side by side on two cores instead of the learned layer running after the
-detector.
+detector's backbone passes and proposals, the template layer (CSRT) and -- in a thread of its own
+-- the learned layer's backbone pass then share the two cores instead of the learned layer running
+after the detector.
 
 ``update`` returns exactly what it returns without ``prepare``: the template's flag is the one
 taken before its learn (as a plain update takes it), the priors are re-read at ``update`` (predicts
@@ -24,6 +24,7 @@ template layer has seen one frame more.
 from __future__ import annotations
 
 from collections import namedtuple
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -38,7 +39,8 @@ def _same(a, b) -> bool:
 
 
 class PixelPhase:
-    _prepared = None  # (image, snapshot, template results) of prepare(), for update() on that image
+    _prepared = None  # (image, snapshot, template results, learned look) of prepare(), for update() on that image
+    _learned_pool = None  # prepare()'s thread for the learned layer (created on first use)
 
     def _take_pending(self, gen: int):
         """The previous frame's box for the layers to learn (None if none / another target)."""
@@ -86,13 +88,25 @@ class PixelPhase:
                 snap = self._snapshot(float(t_s), image_bgr)
                 early = self._look_early(float(t_s))
             pending = self._take_pending(snap.gen)
-            kept, tmpl_box, tmpl_conf = self._template_pixels(image_bgr, snap, pending)
-            look = None
-            if pending is not None and self.learned is not None:
-                self.learned.learn(pending[2])  # both layers learnt it: nothing is left pending
-            if snap.use_dcf and early:
-                look = self.learned.look(kept, snap.dcf_prior)
-            self._prepared = (image_bgr, snap, (kept, tmpl_box, tmpl_conf), look)
+            # the learned layer in a thread of its own beside the template layer (CSRT): on two cores
+            # the two would otherwise be one serial chain longer than the detector beside them
+            learned = None
+            if self.learned is not None and (pending is not None or (snap.use_dcf and early)):
+                if self._learned_pool is None:
+                    self._learned_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracker-learned")
+                learned = self._learned_pool.submit(self._learned_early, image_bgr, snap, pending, early)
+            try:
+                tmpl = self._template_pixels(image_bgr, snap, pending)
+            finally:
+                look = learned.result() if learned is not None else None
+            self._prepared = (image_bgr, snap, tmpl, look)
+
+    def _learned_early(self, image_bgr, snap: PixelSnapshot, pending, early: bool):
+        """prepare()'s learned-layer part: learn the pending box (both layers learn it here: nothing
+        is left pending), then look at this frame's window.  -> the look or None."""
+        if pending is not None:
+            self.learned.learn(pending[2])
+        return self.learned.look(image_bgr, snap.dcf_prior) if snap.use_dcf and early else None
 
     def _pixel_phase(self, image_bgr, snap: PixelSnapshot):
         """Phase 2 for ``update``: the pixel layers' part from prepare() when it ran on this image,
