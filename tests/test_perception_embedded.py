@@ -241,7 +241,9 @@ def test_full_search_every_and_request():
 
     det = EmbeddedDetector((64, 64), full_search_every=3, parallel=False)
     assert [det._take_full(True) for _ in range(7)] == [True, False, False, True, False, False, True]
-    assert det._take_full(False) and det._take_full(False)  # no prior: always the whole frame, not counted
+    assert [det._take_full(True) for _ in range(2)] == [False, False]
+    assert det._take_full(False) and det._take_full(False)  # no prior (no target): always the whole frame
+    assert det._take_full(True) is True  # ... and a new target's first frame with a prior is a full search
     assert det._take_full(True) is False
     det.request_full_search()
     assert det._take_full(True) is True and det._take_full(True) is False

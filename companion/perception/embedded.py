@@ -114,13 +114,19 @@ class EmbeddedDetector:
             self._full_requested = True
 
     def _take_full(self, has_prior: bool) -> bool:
-        """Whether this frame's proposals search the whole frame (and count it)."""
+        """Whether this frame's proposals search the whole frame (and count it).  A frame without
+        a prior (no target) restarts the count: the next target's first frame with a prior is a
+        full search, as the first target's is -- not wherever the previous target's count stood
+        (that made a target's proposals, and an eval sequence's result, depend on how many frames
+        the targets before it had)."""
         with self._full_lock:
             full = (not has_prior or self._full_requested or self.full_search_every <= 1
                     or self._since_full + 1 >= self.full_search_every)
             if has_prior:
                 self._since_full = 0 if full else self._since_full + 1
                 self._full_requested = False
+            else:
+                self._since_full = 10 ** 9
             return full
 
     def _gen(self) -> ProposalGenerator:
