@@ -160,16 +160,24 @@ def test_nanotrack_layer_tracks_and_drives_the_tracker():
     assert abs(est.measured_box_xywh_px[0] - (200 + 24)) <= 5
 
 
-def test_nanotrack_fuse_keeps_its_centre_and_takes_only_scale_from_an_agreeing_proposal():
-    cfg = _nano_cfg("/x", template_blend=0.3, template_min_conf=0.9)
+def test_nanotrack_fuse_keeps_its_centre_and_aspect_and_takes_a_low_passed_scale_from_agreeing_proposals():
+    cfg = _nano_cfg("/x", template_blend=0.3, template_min_conf=0.9, template_scale_alpha=0.8)
     layer = NanoTemplate(cfg, factory=None)  # fuse() is pure: no tracker is built
     tmpl, prop = np.array([100.0, 100.0, 40.0, 40.0]), np.array([96.0, 90.0, 60.0, 50.0])
+    r = np.mean(np.log(prop[2:] / tmpl[2:]))  # the proposal's scale relative to the template
     box = layer.fuse(prop, tmpl, 0.95, True)
     np.testing.assert_allclose(box[:2] + box[2:] / 2, [120.0, 120.0])  # the template's centre
-    np.testing.assert_allclose(box[2:], 0.3 * prop[2:] + 0.7 * tmpl[2:])  # the blend's size
+    np.testing.assert_allclose(box[2:], tmpl[2:] * np.exp(0.3 * r))  # its aspect, 0.3 of the scale in log space
+    # a proposal of the template's own size moves the low-passed scale by (1 - alpha) only
+    np.testing.assert_allclose(layer.fuse(tmpl, tmpl, 0.95, True)[2:], tmpl[2:] * np.exp(0.3 * 0.8 * r))
+    # a box that is not a proposal (the filter's, at the prior's size) is no measurement of the scale
+    np.testing.assert_allclose(layer.fuse(tmpl * [1, 1, 1.2, 1.2], tmpl, 0.95, True, measured=False)[2:],
+                               tmpl[2:] * np.exp(0.3 * 0.8 * r))
+    np.testing.assert_allclose(layer.fuse(None, tmpl, 0.95, True)[2:], tmpl[2:] * np.exp(0.3 * 0.8 * r))  # carried
     np.testing.assert_allclose(layer.fuse(prop, tmpl, 0.5, True), prop)  # unsure (lost) template: the proposal
     np.testing.assert_allclose(layer.fuse(prop, tmpl + [200, 0, 0, 0], 0.95, True), prop)  # disagree
-    np.testing.assert_allclose(layer.fuse(None, tmpl, 0.95, True), tmpl)  # carried
+    flat = NanoTemplate(_nano_cfg("/x", template_blend=0.0, template_min_conf=0.9), factory=None)
+    np.testing.assert_allclose(flat.fuse(prop, tmpl, 0.95, True), tmpl)  # blend 0: the template's box as it is
 
 
 class _ScriptedDcf:

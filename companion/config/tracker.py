@@ -38,7 +38,9 @@ class TrackerConfig(_Section):
     # nanotrack: OpenCV's TrackerNano with the user's NanoTrack V2 ONNX files (*backbone*.onnx and
     # *head*.onnx) in this folder (~ expanded; a relative path is taken from the working directory)
     template_weights_dir: str = ""
-    template_blend: Unit = 0.5  # weight of the chosen proposal in the fused box (1 = proposal only)
+    template_blend: Unit = 0.5  # weight of the chosen proposal in the fused box (1 = proposal only;
+    # nanotrack: the weight of the proposals' low-passed scale in the box's size, in log space)
+    template_scale_alpha: Unit = 0.8  # nanotrack: per-frame memory of that scale (ratio <- a ratio + (1 - a) new)
     template_fuse_min_iou: Unit = 0.3  # blend only when the proposal and the template agree this much
     template_min_conf: Unit = 0.5  # template estimates below this confidence are ignored
     template_carry: bool = False  # while TRACKING, the template's box stands in for a missing proposal
@@ -77,6 +79,8 @@ class TrackerConfig(_Section):
             unread += ["template_learn_rate", "template_search_factor"]
         if self.template_backend == "ncc":
             unread += ["template_reinit_iou"]
+        if self.template_backend in ("ncc", "csrt"):
+            unread += ["template_scale_alpha"]
         if self.template_backend in ("ncc", "csrt"):
             unread += ["template_weights_dir"]
         bad = [k for k in unread if getattr(self, k) != type(self).model_fields[k].default]

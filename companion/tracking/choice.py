@@ -86,6 +86,6 @@ class Choice:
             return chosen, best, from_proposal, False
         box = np.asarray(res.box, float)  # the filter leads: its peak, the prior's size (the template refines)
         if use_tmpl:
-            box = self.refiner.fuse(box, tmpl_box, tmpl_conf, True)
+            box = self.refiner.fuse(box, tmpl_box, tmpl_conf, True, measured=False)  # the filter's size is the prior's
         self._score = float(res.psr)
         return box, -1, False, True

@@ -50,7 +50,7 @@ class _Layer:
         self.cfg = cfg
         self.ready = False
 
-    def fuse(self, chosen, tmpl_box, conf: float, tracking: bool):
+    def fuse(self, chosen, tmpl_box, conf: float, tracking: bool, measured: bool = True):
         cfg = self.cfg
         ok_t = tmpl_box is not None and conf >= cfg.template_min_conf
         if chosen is not None:
@@ -156,21 +156,46 @@ class NanoTemplate(CsrtTemplate):
 
     A learned Siamese tracker places the target more precisely than the loose proposals (their
     mean IoU with the truth is ~0.67 even when the right one is picked), but its scale follows a
-    fast approach or retreat only slowly (a per-frame scale penalty).  So where a proposal agrees
-    with it, the fused box keeps the template's centre and takes only the size from the blend
-    (``template_blend`` = the proposal's weight in it); a disagreeing or missing proposal leaves
-    the CSRT rule (the proposal alone, or the template carried)."""
+    fast approach or retreat only slowly (a per-frame scale penalty) and drifts on clutter.  So the
+    fused box keeps the template's centre and aspect; its size is the template's times the scale of
+    the agreeing proposals relative to it (geometric mean of the w and h ratios), low-passed over
+    frames (``template_scale_alpha``: one proposal's size is too noisy -- per frame it costs more
+    than it corrects) and weighted in log space by ``template_blend`` (0 = the template's size).
+    The ratio is measured only where a chosen proposal agrees with a confident template; a
+    disagreeing or missing proposal leaves the CSRT rule (the proposal alone, or the template
+    carried at the corrected size).  A re-initialisation starts the ratio again."""
 
     learned = True  # a learned tracker: leads the other layers while confident (Choice._learned_template_leads)
 
-    def fuse(self, chosen, tmpl_box, conf: float, tracking: bool):
+    def __init__(self, cfg, factory):
+        super().__init__(cfg, factory)
+        self._log_scale = None  # low-passed log(proposal size / template size); None = not measured yet
+
+    def _init(self, image, box):
+        super()._init(image, box)
+        self._log_scale = None
+
+    def _scaled(self, tmpl_box) -> np.ndarray:
+        t = np.asarray(tmpl_box, float)
+        if self._log_scale is None or self.cfg.template_blend <= 0:
+            return t
+        size = t[2:] * float(np.exp(self.cfg.template_blend * self._log_scale))
+        centre = t[:2] + t[2:] / 2
+        return np.array([centre[0] - size[0] / 2, centre[1] - size[1] / 2, size[0], size[1]])
+
+    def fuse(self, chosen, tmpl_box, conf: float, tracking: bool, measured: bool = True):
+        """``measured``: ``chosen`` is a proposal (its size is a measurement of the target's)."""
         cfg = self.cfg
-        if (chosen is not None and tmpl_box is not None and conf >= cfg.template_min_conf
-                and _iou(chosen, tmpl_box) >= cfg.template_fuse_min_iou):
+        ok_t = tmpl_box is not None and conf >= cfg.template_min_conf
+        if chosen is not None and ok_t and _iou(chosen, tmpl_box) >= cfg.template_fuse_min_iou:
             t, c = np.asarray(tmpl_box, float), np.asarray(chosen, float)
-            size = cfg.template_blend * c[2:] + (1 - cfg.template_blend) * t[2:]
-            centre = t[:2] + t[2:] / 2
-            return np.array([centre[0] - size[0] / 2, centre[1] - size[1] / 2, size[0], size[1]])
+            if measured and np.all(c[2:] > 0) and np.all(t[2:] > 0):
+                r = float(np.mean(np.log(c[2:] / t[2:])))
+                a = cfg.template_scale_alpha
+                self._log_scale = r if self._log_scale is None else a * self._log_scale + (1 - a) * r
+            return self._scaled(t)
+        if chosen is None and ok_t and tracking and cfg.template_carry:
+            return self._scaled(tmpl_box)
         return super().fuse(chosen, tmpl_box, conf, tracking)
 
     def _confidence(self) -> float:
