@@ -166,3 +166,29 @@ def test_the_learned_layers_early_look_is_used_and_changes_nothing(frames, lead)
     for (s0, b0, c0, v0), (s1, b1, c1, v1) in zip(seq[:n], con[:n]):
         assert s0 == s1 and np.array_equal(b0, b1) and c0 == c1 and np.array_equal(v0, v1)
     assert seq_dcf.looks == len(seq) and con_dcf.looks == len(imgs) - 1  # the skipped frame was prepared
+
+
+@pytest.mark.skipif(not SOT.is_dir(), reason="../shared/data/sot not beside the checkout")
+def test_close_joins_the_learned_layers_thread(frames):
+    """prepare() runs the learned layer in a thread of its own; close() joins it (the perception
+    stage closes the tracker when it ends), and a later prepare() starts a new one."""
+    import threading
+
+    prof, imgs, dets, box = frames
+    trk = Tracker(prof.tracker, PinholeCamera.from_config(prof.camera))
+    assert trk.learned is not None  # the shipped profile has the learned layer
+    trk.select_box(box, dets[0], image_bgr=imgs[0])
+
+    def alive():
+        return [t for t in threading.enumerate() if t.name.startswith("tracker-learned") and t.is_alive()]
+
+    for i in (1, 2):
+        trk.prepare(imgs[i], i / 30.0)
+        trk.update(dets[i], image_bgr=imgs[i])
+    assert alive()
+    trk.close()
+    assert not alive()
+    trk.prepare(imgs[3], 3 / 30.0)
+    assert trk.update(dets[3], image_bgr=imgs[3]).state is not None
+    trk.close()
+    assert not alive()

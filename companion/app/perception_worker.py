@@ -93,6 +93,9 @@ class PerceptionStage:
         if self._prep_pool is not None:
             self._prep_pool.shutdown(wait=True)
             self._prep_pool = None
+        close = getattr(self.app.tracker, "close", None)  # the tracker's own pixel thread (Tracker.prepare)
+        if close is not None:
+            close()
 
     def deliver(self, frame: Frame, dets: Detections) -> None:
         app = self.app

@@ -101,6 +101,12 @@ class PixelPhase:
                 look = learned.result() if learned is not None else None
             self._prepared = (image_bgr, snap, tmpl, look)
 
+    def close(self) -> None:
+        """Join prepare()'s learned-layer thread (a later prepare() starts a new one)."""
+        pool, self._learned_pool = self._learned_pool, None
+        if pool is not None:
+            pool.shutdown(wait=True)
+
     def _learned_early(self, image_bgr, snap: PixelSnapshot, pending, early: bool):
         """prepare()'s learned-layer part: learn the pending box (both layers learn it here: nothing
         is left pending), then look at this frame's window.  -> the look or None."""
