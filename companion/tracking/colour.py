@@ -23,6 +23,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from companion.tracking.scoring import box_or_none
+
 BINS = (16, 8)  # hue x saturation (value left out: illumination changes it more than identity)
 SHRINK = 0.15  # share of the box's width / height left out at each side
 SAMPLES = 48  # at most this many pixels per side enter the histogram
@@ -31,10 +33,8 @@ LEVEL_RATE = 0.05  # running level <- (1 - rate) level + rate coefficient, per t
 
 def colour_hist(image_bgr, box_xywh) -> np.ndarray | None:
     """Normalised hue-saturation histogram of the box's inner part, or None (no pixels / bad box)."""
-    if image_bgr is None or box_xywh is None:
-        return None
-    b = np.asarray(box_xywh, float).reshape(-1)
-    if b.size != 4 or not np.all(np.isfinite(b)) or b[2] <= 0 or b[3] <= 0:
+    b = box_or_none(box_xywh)
+    if image_bgr is None or b is None:
         return None
     H, W = image_bgr.shape[:2]
     x0, y0 = int(max(0.0, b[0] + SHRINK * b[2])), int(max(0.0, b[1] + SHRINK * b[3]))

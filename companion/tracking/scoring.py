@@ -19,6 +19,16 @@ def valid_boxes(boxes_xywh: np.ndarray) -> np.ndarray:
     return np.all(np.isfinite(b), axis=1) & (b[:, 2] > 0) & (b[:, 3] > 0)
 
 
+def box_or_none(b) -> np.ndarray | None:
+    """One box as a float (4,) array, or None when it is missing, not finite or has no area."""
+    if b is None:
+        return None
+    a = np.asarray(b, dtype=float).reshape(-1)
+    if a.size != 4 or not np.all(np.isfinite(a)) or a[2] <= 0 or a[3] <= 0:
+        return None
+    return a
+
+
 def iou_one_to_many(box_xywh: np.ndarray | None, boxes_xywh: np.ndarray) -> np.ndarray:
     """IOU of one box with each of N boxes -> (N,), 0 where undefined."""
     b = np.asarray(boxes_xywh, dtype=float).reshape(-1, 4)

@@ -46,16 +46,7 @@ from companion.tracking.colour import ColourIdentity
 from companion.tracking.ekf import BoxEkf
 from companion.tracking.memory import AppearanceMemory
 from companion.tracking.pixels import PixelPhase, PixelSnapshot
-from companion.tracking.scoring import centre_gate, combined_scores, iou_one_to_many, valid_boxes
-
-
-def _box_or_none(b) -> np.ndarray | None:
-    if b is None:
-        return None
-    a = np.asarray(b, dtype=float).reshape(-1)
-    if a.size != 4 or not np.all(np.isfinite(a)) or a[2] <= 0 or a[3] <= 0:
-        return None
-    return a
+from companion.tracking.scoring import box_or_none, centre_gate, combined_scores, iou_one_to_many, valid_boxes
 
 
 class Tracker(Choice, PixelPhase):
@@ -202,7 +193,7 @@ class Tracker(Choice, PixelPhase):
     def _select_point(self, detections, start):
         self._reset()
         t = float(detections.t_s)
-        box = _box_or_none(start.box_xywh_px)
+        box = box_or_none(start.box_xywh_px)
         if box is None:
             return self._estimate(t), None, self._gen
         i = start.detection_index
@@ -224,7 +215,7 @@ class Tracker(Choice, PixelPhase):
 
     def _select_box(self, box_xywh_px, detections):
         self._reset()
-        box = _box_or_none(box_xywh_px)
+        box = box_or_none(box_xywh_px)
         t = float(detections.t_s) if detections is not None else 0.0
         if box is None:
             return self._estimate(t), None, self._gen
@@ -243,7 +234,7 @@ class Tracker(Choice, PixelPhase):
             j = int(np.argmax(ious))
             if ious[j] >= 0.3:
                 feat = detections.features[j]
-        if detections.target_feature is not None and _box_or_none(detections.mask_box_xywh_px) is not None:
+        if detections.target_feature is not None and box_or_none(detections.mask_box_xywh_px) is not None:
             if iou_one_to_many(box, detections.mask_box_xywh_px)[0] >= 0.5:
                 feat = detections.target_feature
         return feat
@@ -393,7 +384,7 @@ class Tracker(Choice, PixelPhase):
         feat = None
         if from_proposal and feats is not None:
             feat = feats[best]
-        mb = _box_or_none(detections.mask_box_xywh_px)
+        mb = box_or_none(detections.mask_box_xywh_px)
         if detections.target_feature is not None and mb is not None and iou_one_to_many(chosen, mb)[0] >= 0.3:
             feat = detections.target_feature
         self.memory.update(feat)
