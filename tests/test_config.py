@@ -200,7 +200,8 @@ def test_a_template_field_only_another_backend_reads_is_refused():
 
     with pytest.raises(ValidationError, match="template_search_factor"):
         TrackerConfig(template_backend="csrt", template_search_factor=4.0)
-    with pytest.raises(ValidationError, match="template_reinit_iou"):
-        TrackerConfig(template_backend="ncc", template_reinit_iou=0.3)
-    TrackerConfig(template_backend="off", template_reinit_iou=0.3)  # switched off: not an error
+    with pytest.raises(ValidationError, match="template_min_conf"):
+        TrackerConfig(template_backend="csrt", template_min_conf=0.3)  # csrt reports no confidence
+    TrackerConfig(template_backend="off", template_min_conf=0.3)  # switched off: not an error
+    TrackerConfig(template_backend="ncc", template_min_conf=0.3)
     TrackerConfig(template_backend="ncc", template_search_factor=4.0)

@@ -41,12 +41,15 @@ class TrackerConfig(_Section):
     template_blend: Unit = 0.5  # weight of the chosen proposal in the fused box (1 = proposal only;
     # nanotrack: the weight of the proposals' low-passed scale in the box's size, in log space)
     template_scale_alpha: Unit = 0.8  # nanotrack: per-frame memory of that scale (ratio <- a ratio + (1 - a) new)
-    template_fuse_min_iou: Unit = 0.3  # blend only when the proposal and the template agree this much
-    template_min_conf: Unit = 0.5  # template estimates below this confidence are ignored
+    # blend only when the proposal and the template agree this much; csrt / nanotrack: below it
+    # with their own box, the template is re-initialised on the fused box (it lost the target)
+    template_fuse_min_iou: Unit = 0.3
+    # ncc / nanotrack: template estimates below this confidence are ignored (csrt reports success or
+    # failure only: it reads no confidence)
+    template_min_conf: Unit = 0.5
     template_carry: bool = False  # while TRACKING, the template's box stands in for a missing proposal
     template_learn_rate: Unit = 0.1  # ncc: template <- (1 - r) template + r patch
     template_search_factor: Pos = 3.0  # ncc: search window side, in box sizes
-    template_reinit_iou: Unit = 0.6  # csrt: re-initialise on the fused box below this IOU with its own
     # Template-led association: while TRACKING with a confident template, only proposals that agree
     # with it (IOU >= template_fuse_min_iou) may be chosen (they correct its scale); a disagreeing
     # proposal may take over only after the template has found no agreeing proposal for
@@ -77,8 +80,8 @@ class TrackerConfig(_Section):
         unread = []
         if self.template_backend in ("csrt", "nanotrack"):
             unread += ["template_learn_rate", "template_search_factor"]
-        if self.template_backend == "ncc":
-            unread += ["template_reinit_iou"]
+        if self.template_backend == "csrt":
+            unread += ["template_min_conf"]
         if self.template_backend in ("ncc", "csrt"):
             unread += ["template_scale_alpha"]
         if self.template_backend in ("ncc", "csrt"):

@@ -10,7 +10,8 @@ Backends (``tracker.template_backend``):
 * ``ncc``: multi-scale normalised cross-correlation (``cv2.matchTemplate``) of a slowly updated
   template in a window around the last box (main OpenCV only);
 * ``csrt``: OpenCV's discriminative correlation filter with channel and spatial reliability
-  (opencv-contrib), re-initialised on the fused box when it drifts from it;
+  (opencv-contrib), re-initialised on the fused box when it disagrees with it (IOU below
+  ``template_fuse_min_iou``);
 * ``nanotrack``: bring-your-own learned layer -- OpenCV's ``TrackerNano`` (a Siamese tracker) with
   the user's NanoTrack V2 ONNX files in ``template_weights_dir``; same interface and re-init rule as
   ``csrt``, its confidence is the tracker's own classification score (``getTrackingScore``).
@@ -147,7 +148,7 @@ class CsrtTemplate(_Layer):
         return 1.0  # CSRT reports success or failure only
 
     def learn(self, image, box):
-        if _iou(self._last, box) < self.cfg.template_reinit_iou:
+        if _iou(self._last, box) < self.cfg.template_fuse_min_iou:  # it lost the target: restart it there
             self._init(image, box)
 
 
