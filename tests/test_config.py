@@ -204,4 +204,7 @@ def test_a_template_field_only_another_backend_reads_is_refused():
         TrackerConfig(template_backend="csrt", template_min_conf=0.3)  # csrt reports no confidence
     TrackerConfig(template_backend="off", template_min_conf=0.3)  # switched off: not an error
     TrackerConfig(template_backend="ncc", template_min_conf=0.3)
+    with pytest.raises(ValidationError, match="csrt_admm_iterations"):
+        TrackerConfig(template_backend="ncc", csrt_admm_iterations=3)  # a CSRT parameter, no CSRT
+    TrackerConfig(template_backend="off", csrt_admm_iterations=3)
     TrackerConfig(template_backend="ncc", template_search_factor=4.0)

@@ -34,6 +34,35 @@ def test_layer_off_by_default_and_backend_fallback():
     assert isinstance(build_template_layer(_cfg()), NccTemplate)
 
 
+def _csrt_boxes(cfg, frames):
+    layer = build_template_layer(cfg)
+    layer.start(frames[0], np.array([60.0, 40.0, 120.0, 150.0]))
+    return [layer.locate(f, None)[0] for f in frames[1:]]
+
+
+@pytest.mark.parametrize("field,value", [("csrt_admm_iterations", 1), ("csrt_admm_iterations", 2)])
+def test_csrt_parameters_act(field, value):
+    """The tracker.csrt_* fields are OpenCV's TrackerCSRT_Params: the schema's defaults track as a
+    plain TrackerCSRT_create(); each field set otherwise changes the boxes."""
+    if not hasattr(cv2, "TrackerCSRT_Params"):
+        pytest.skip("no CSRT in this OpenCV")
+    tex = np.repeat(np.repeat(np.random.default_rng(5).integers(0, 255, (15, 12, 3), dtype=np.uint8), 10, 0), 10, 1)
+    frames = []
+    for k in range(4):
+        img = np.full((300, 400, 3), 90, np.uint8)
+        img[40 + 3 * k:190 + 3 * k, 60 + 4 * k:180 + 4 * k] = tex[:150, :120]
+        frames.append(img)
+    cfg = _cfg(template_backend="csrt")
+    if not hasattr(build_template_layer(cfg), "_factory"):
+        pytest.skip("no CSRT in this OpenCV")
+    plain = cv2.TrackerCSRT_create()
+    plain.init(frames[0], (60, 40, 120, 150))
+    want = [np.asarray(plain.update(f)[1], float) for f in frames[1:]]
+    np.testing.assert_array_equal(_csrt_boxes(cfg, frames), want)
+    other = _csrt_boxes(_cfg(template_backend="csrt", **{field: value}), frames)
+    assert any(not np.array_equal(a, b) for a, b in zip(other, want))
+
+
 def test_ncc_locates_the_target():
     layer = build_template_layer(_cfg())
     layer.start(_image(100, 100), np.array([100.0, 100.0, 20.0, 30.0]))

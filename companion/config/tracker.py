@@ -9,6 +9,10 @@ from pydantic import Field, model_validator
 from companion.config._base import NonNeg, Pos, Unit, _Section
 
 # --------------------------------------------------------------------------- tracker
+# the tracker.csrt_* fields -> the cv2.TrackerCSRT_Params attribute each sets (tracking/template.py)
+CSRT_PARAMS = {"csrt_admm_iterations": "admm_iterations"}
+
+
 class EkfConfig(_Section):
     """Constant-velocity box EKF with gyro compensation (method.md section 2)."""
 
@@ -50,6 +54,10 @@ class TrackerConfig(_Section):
     template_carry: bool = False  # while TRACKING, the template's box stands in for a missing proposal
     template_learn_rate: Unit = 0.1  # ncc: template <- (1 - r) template + r patch
     template_search_factor: Pos = 3.0  # ncc: search window side, in box sizes
+    # csrt: the iterations of its filter solver (ADMM) per frame (OpenCV's
+    # TrackerCSRT_Params.admm_iterations; OpenCV's default 4).  CSRT's update is the largest single
+    # part of the tracking path's CPU per frame (README "Speed of the tracking path").
+    csrt_admm_iterations: Annotated[int, Field(ge=1)] = 4
     # Template-led association: while TRACKING with a confident template, only proposals that agree
     # with it (IOU >= template_fuse_min_iou) may be chosen (they correct its scale); a disagreeing
     # proposal may take over only after the template has found no agreeing proposal for
@@ -82,6 +90,8 @@ class TrackerConfig(_Section):
             unread += ["template_learn_rate", "template_search_factor"]
         if self.template_backend == "csrt":
             unread += ["template_min_conf"]
+        if self.template_backend in ("ncc", "nanotrack"):
+            unread += list(CSRT_PARAMS)
         if self.template_backend in ("ncc", "csrt"):
             unread += ["template_scale_alpha"]
         if self.template_backend in ("ncc", "csrt"):

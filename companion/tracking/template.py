@@ -249,6 +249,23 @@ def nanotrack_factory(weights_dir: str | os.PathLike):
     return factory
 
 
+def csrt_factory(create, cfg):
+    """A zero-argument factory of CSRT trackers (``create``: OpenCV's ``TrackerCSRT_create``) with
+    the profile's ``tracker.csrt_*`` parameters (``companion.config.tracker.CSRT_PARAMS``)."""
+    from companion.config.tracker import CSRT_PARAMS
+
+    params_cls = getattr(cv2, "TrackerCSRT_Params", None) or getattr(getattr(cv2, "legacy", None), "TrackerCSRT_Params", None)
+    values = {attr: getattr(cfg, key) for key, attr in CSRT_PARAMS.items() if hasattr(cfg, key)}
+
+    def factory():
+        p = params_cls()
+        for attr, v in values.items():
+            setattr(p, attr, v)
+        return create(p)
+
+    return factory
+
+
 def build_template_layer(cfg):
     if getattr(cfg, "lambda_template", 0.0) <= 0 and not getattr(cfg, "template_carry", False):
         return None
@@ -262,5 +279,5 @@ def build_template_layer(cfg):
         if f is None:
             backend = "ncc"  # main OpenCV has no CSRT: fall back rather than fail in flight
         else:
-            return CsrtTemplate(cfg, f)
+            return CsrtTemplate(cfg, csrt_factory(f, cfg))
     return NccTemplate(cfg)
