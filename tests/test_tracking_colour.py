@@ -66,8 +66,8 @@ def _run(swap_colour, cfg):
 
 def test_a_look_alike_of_other_colours_is_coasting_not_tracking():
     """Every geometric layer agrees on the swapped object (same box, same motion): only its colours
-    tell.  With the colour layer it is reported COASTING (and the estimate still follows it); the
-    same colours stay TRACKING; without the layer the swap is TRACKING throughout."""
+    tell.  With the colour layer it is reported COASTING; the same colours stay TRACKING; without
+    the layer the swap is TRACKING throughout."""
     on = TrackerConfig(colour_ratio_min=0.6)
     states = _run(BLUE, on)
     assert all(s == TrackState.TRACKING for s in states[:7]), states
@@ -82,3 +82,25 @@ def test_no_image_no_colour_veto():
     tr.select_box(b, _dets(0, [b]))
     assert tr.colour is not None and tr.colour.model is None
     assert tr.update(_dets(1, [b + [4, 0, 0, 0]])).state == TrackState.TRACKING
+
+
+def test_the_estimate_does_not_follow_a_box_of_other_colours():
+    """The target (red, moving right) goes behind an occluder; the only proposal is the occluder
+    (blue, a growing box drifting left: the ratchet a lambda_iou chain follows).  The estimate
+    coasts on the target's motion instead of following it, and the target is TRACKING again where
+    it reappears."""
+    tr = Tracker(TrackerConfig(colour_ratio_min=0.6, reacquire_score_min=0.5), None, refiner=None, learned=None)
+    target = lambda k: np.array([100.0 + 4 * k, 150.0, 40.0, 60.0])  # noqa: E731
+    tr.select_box(target(0), _dets(0, [target(0)]), image_bgr=_img(target(0)))
+    for k in range(1, 8):
+        assert tr.update(_dets(k, [target(k)]), image_bgr=_img(target(k))).state == TrackState.TRACKING
+    for k in range(8, 14):  # the occluder: proposals overlapping the last box, growing and moving left
+        occ = np.array([100.0 + 4 * 7 - 6 * (k - 7), 145.0, 40.0 + 6 * (k - 7), 70.0])
+        est = tr.update(_dets(k, [occ]), image_bgr=_img(occ, BLUE))
+        assert est.state != TrackState.TRACKING
+    # the estimate went on to the right with the target, not left with the occluder
+    assert est.box_xywh_px[0] > target(7)[0], est.box_xywh_px
+    est = tr.update(_dets(14, [target(14)]), image_bgr=_img(target(14)))
+    assert est.state == TrackState.TRACKING
+    assert abs(est.box_xywh_px[0] - target(14)[0]) < 8.0
+

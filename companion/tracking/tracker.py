@@ -354,18 +354,24 @@ class Tracker(Choice, PixelPhase):
                                                                           tmpl_conf, use_tmpl)
         else:
             chosen, best, from_proposal = self._choose(boxes, s, terms, t, tmpl_box, tmpl_conf, use_tmpl)
-        coeff = None
-        if chosen is not None and confirmed and self.colour is not None:
+        coeff, colour_ok = None, True
+        if chosen is not None and self.colour is not None:
             # the colour identity layer vetoes a box whose colours are not the target's (the layers
             # that follow it drift together onto a look-alike; a veto is an unconfirmed box)
-            confirmed, coeff = self.colour.check(image_bgr, chosen)
+            colour_ok, coeff = self.colour.check(image_bgr, chosen)
+            confirmed = confirmed and colour_ok
         if chosen is not None and not confirmed:
-            # a box the learned or the colour layer does not confirm: the estimate follows it, the state says COASTING
-            # (no measurement, no appearance or filter learning, the coast timeout runs on)
-            z = chosen.copy()
-            z[:2] += lag
-            self.ekf.update(z)
-            self._last_box = chosen
+            # a box the learned or the colour layer does not confirm: the state says COASTING (no
+            # measurement, no appearance or filter learning, the coast timeout runs on).  The estimate
+            # follows it only when its colours are the target's (the filter alone is often blind on
+            # the target: a growing car, a turning rider); a box of other colours is an occluder or a
+            # neighbour, and following it ratchets the estimate (and the lambda_iou / lambda_ekf terms)
+            # away from where the target reappears: the estimate coasts on the filter's motion instead.
+            if colour_ok:
+                z = chosen.copy()
+                z[:2] += lag
+                self.ekf.update(z)
+                self._last_box = chosen
             if self.state == TrackState.TRACKING:
                 self.state = TrackState.COASTING
             self._advance(t, None)
