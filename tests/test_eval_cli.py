@@ -70,3 +70,5 @@ def test_bad_dataset_is_a_clear_error(tmp_path, capsys):
     assert main(["eval", "--dataset", str(tmp_path), "--trackers", "bogus", "--out", str(tmp_path)]) == 2
     assert main(["eval", "--dataset", str(tmp_path), "--trackers", "mil", "--init", "tap", "--out", str(tmp_path)]) == 2
     assert "--init" in capsys.readouterr().err
+    assert main(["eval", "--dataset", str(tmp_path), "--trackers", "mil", "--starts", "0", "--out", str(tmp_path)]) == 2
+    assert "--starts" in capsys.readouterr().err

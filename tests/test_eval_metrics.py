@@ -103,3 +103,27 @@ def test_layouts(tmp_path):
     assert np.isnan(u[0].gt_xywh[1]).all()
     assert len(find_sequences(otb)) == 1  # a single sequence folder
     np.testing.assert_allclose(load_groundtruth(otb / "groundtruth_rect.txt")[2], [2, 3, 5, 6])
+
+
+def test_tre_starts_begin_on_annotated_frames():
+    """OTB TRE: k start frames at i * N / k, each moved on to the first annotated frame, each
+    running to the end; @0 is the whole sequence; k = 1 is the one-pass evaluation."""
+    from pathlib import Path
+
+    from companion.eval.datasets import Sequence
+
+    gt = np.array([[1, 1, 5, 5]] * 12, float)
+    gt[4:6] = np.nan  # out of view: a start at 4 moves on to 6
+    gt[8, 2] = 0.0  # a zero-size box is no start either
+    s = Sequence("s", [Path(f"{i}.jpg") for i in range(12)], gt)
+    assert [x.name for x in s.starts(1)] == ["s@0"] and len(s.starts(1)[0]) == 12
+    segs = s.starts(3)  # nominal starts 0, 4, 8
+    assert [x.name for x in segs] == ["s@0", "s@6", "s@9"]
+    assert [len(x) for x in segs] == [12, 6, 3]
+    np.testing.assert_array_equal(segs[1].gt_xywh, gt[6:])
+    assert segs[2].frames[0] == Path("9.jpg")
+    assert [x.name for x in s.starts(12)][:5] == ["s@0", "s@1", "s@2", "s@3", "s@6"]  # duplicates dropped
+    import pytest
+
+    with pytest.raises(ValueError):
+        s.starts(0)

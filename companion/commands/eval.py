@@ -44,6 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="eval_out", metavar="DIR")
     p.add_argument("--render", action="store_true", help="write an annotated video per sequence")
     p.add_argument("--max-frames", type=int, default=0, metavar="N", help="use only the first N frames of each sequence")
+    p.add_argument("--starts", type=int, default=1, metavar="K",
+                   help="OTB's temporal robustness (TRE): run each sequence from K start frames (0, N/K, 2N/K, ...; "
+                        "rows NAME@FRAME), means over all of them (default 1: one pass from the first frame)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -150,6 +153,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         base = load_profile(args.profile)
         inits = parse_inits(args.init)
+        if args.starts < 1:
+            raise ValueError(f"--starts {args.starts}: expected K >= 1")
         overrides = _parse_set(args.set)
         if overrides:
             base = base.with_overrides(overrides)
@@ -165,8 +170,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"companion eval: no annotated sequences under {args.dataset}", file=sys.stderr)
         return 2
     seqs = [s.truncated(args.max_frames) for s in seqs]
+    if args.starts > 1:
+        seqs = [seg for s in seqs for seg in s.starts(args.starts)]
     names = [t.strip() for t in args.trackers.split(",") if t.strip()]
-    notes = [f"dataset {args.dataset}: {len(seqs)} sequences, {sum(len(s) for s in seqs)} frames",
+    notes = [f"dataset {args.dataset}: {len(seqs)} sequences, {sum(len(s) for s in seqs)} frames"
+             + (f" ({args.starts} start frames per sequence, OTB TRE: rows NAME@FRAME)" if args.starts > 1 else ""),
              f"profile {base.name} (perception backend {base.perception.backend})",
              "real sequences carry no gyro: the companion EKF predicts without rate input"
              + ("" if base.tracker.lambda_ekf_no_gyro is None else

@@ -46,6 +46,29 @@ class Sequence:
             return self
         return Sequence(self.name, self.frames[:n], self.gt_xywh[:n], self.fps)
 
+    def starts(self, k: int) -> list["Sequence"]:
+        """OTB's temporal robustness evaluation (TRE, Wu et al. 2013, with ``k`` segments instead of
+        20): the sequence from ``k`` start frames, the i-th the first annotated frame (finite, positive
+        size: a tracker starts on it) at or after ``i * len / k``, each to the end and named
+        ``NAME@FRAME`` (``@0`` is the whole sequence).  One start per sequence (``k = 1``) is the
+        usual one-pass evaluation; several make a per-sequence result that a chaotic event (one
+        re-detection going one way or the other) cannot swing alone."""
+        if k < 1:
+            raise ValueError(f"starts: expected k >= 1, not {k}")
+        g = self.gt_xywh
+        ok = np.isfinite(g).all(axis=1) & (g[:, 2] > 0) & (g[:, 3] > 0)
+        out, seen = [], set()
+        for i in range(k):
+            idx = np.flatnonzero(ok[int(i * len(self) / k):])
+            if not len(idx):
+                continue
+            f = int(i * len(self) / k) + int(idx[0])
+            if f in seen or len(self) - f < 2:
+                continue
+            seen.add(f)
+            out.append(Sequence(f"{self.name}@{f}", self.frames[f:], g[f:], self.fps))
+        return out
+
 
 def load_groundtruth(path: Path) -> np.ndarray:
     rows = []
