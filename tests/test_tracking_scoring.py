@@ -3,8 +3,7 @@
 import numpy as np
 
 from companion.tracking.memory import AppearanceMemory
-from companion.tracking.scoring import (centre_gate, combined_scores, cosine_to_many, iou_one_to_many,
-                                        iou_pairwise, valid_boxes)
+from companion.tracking.scoring import combined_scores, cosine_to_many, iou_one_to_many, iou_pairwise, valid_boxes
 
 
 def test_iou_hand_made():
@@ -51,11 +50,6 @@ def test_appearance_beats_a_closer_distractor():
     assert int(np.argmax(s_all)) == 1
 
 
-def test_centre_gate():
-    ref = np.array([100.0, 100.0, 10.0, 10.0])
-    boxes = np.array([[105, 100, 10, 10], [400, 400, 10, 10], [100, 100, 100, 100], [100, 100, 12, 12]], float)
-    np.testing.assert_array_equal(centre_gate(boxes, ref, 3.0), [True, False, False, True])
-    assert centre_gate(boxes, ref, 0.0).all()
 
 
 def test_memory_complementary_filter():

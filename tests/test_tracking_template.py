@@ -107,7 +107,7 @@ def test_template_lead_rejects_a_disagreeing_distractor(lead):
     # The target moves right; its own proposal disappears and a distractor proposal appears beside
     # it, overlapping the last box a little (IOU term > accept_score_min).  Template-led: the
     # distractor is not chosen, the template carries; without it the tracker jumps.
-    cfg = _cfg(template_lead=lead, template_lead_patience_s=1.0, accept_score_min=0.3, lambda_ekf=0.0)
+    cfg = _cfg(template_lead=lead, accept_score_min=0.3, lambda_ekf=0.0)
     tr = Tracker(cfg, None, refiner=build_template_layer(cfg))
     tr.select_point(_dets(0.0, 0, [[100, 100, 20, 30]]), 110, 115, image_bgr=_image(100, 100))
     est = tr.update(_dets(0.1, 1, [[88, 104, 20, 30]]), image_bgr=_image(103, 100))
@@ -115,6 +115,19 @@ def test_template_lead_rejects_a_disagreeing_distractor(lead):
         assert est.state == TrackState.TRACKING and abs(est.measured_box_xywh_px[0] - 103) <= 2
     else:
         assert abs(est.measured_box_xywh_px[0] - 88) <= 1
+
+
+def test_template_lead_lets_a_disagreeing_proposal_re_acquire_on_the_next_frame():
+    # The same distractor, with the re-acquisition bar below its score: template-led, it is refused
+    # on the first frame without an agreeing proposal (the template carries the box) and is a
+    # re-acquisition on the next one.
+    cfg = _cfg(template_lead=True, accept_score_min=0.3, reacquire_score_min=0.3, lambda_ekf=0.0)
+    tr = Tracker(cfg, None, refiner=build_template_layer(cfg))
+    tr.select_point(_dets(0.0, 0, [[100, 100, 20, 30]]), 110, 115, image_bgr=_image(100, 100))
+    est = tr.update(_dets(0.1, 1, [[88, 104, 20, 30]]), image_bgr=_image(103, 100))
+    assert est.state == TrackState.TRACKING and abs(est.measured_box_xywh_px[0] - 103) <= 2
+    est = tr.update(_dets(0.2, 2, [[88, 104, 20, 30]]), image_bgr=_image(106, 100))
+    assert abs(est.measured_box_xywh_px[0] - 88) <= 1
 
 
 def test_lambda_ekf_no_gyro_applies_only_until_a_gyro_sample():

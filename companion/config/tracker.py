@@ -34,7 +34,6 @@ class TrackerConfig(_Section):
     accept_score_min: NonNeg = 1.0  # best combined score below this: no association this frame
     reacquire_score_min: NonNeg = 2.4  # while coasting, a box must score this much to re-acquire
     coast_timeout_s: Pos = 2.0  # coasting longer than this = lost
-    gate_centre_factor: NonNeg = 3.0  # candidate boxes: centre within this many box sizes of the prediction
     # Beyond the paper: the pixel template layer (companion/tracking/template.py) that refines the
     # loose proposals.  lambda_template = 0 and template_carry = false switch it off.
     lambda_template: NonNeg = 0.0  # weight of IOU(template box, b) in the combined score
@@ -58,12 +57,11 @@ class TrackerConfig(_Section):
     # TrackerCSRT_Params.admm_iterations; OpenCV's default 4).  CSRT's update is the largest single
     # part of the tracking path's CPU per frame (README "Speed of the tracking path").
     csrt_admm_iterations: Annotated[int, Field(ge=1)] = 4
-    # Template-led association: while TRACKING with a confident template, only proposals that agree
-    # with it (IOU >= template_fuse_min_iou) may be chosen (they correct its scale); a disagreeing
-    # proposal may take over only after the template has found no agreeing proposal for
-    # template_lead_patience_s, and then only at reacquire_score_min (appearance-gated re-detection).
+    # Template-led association: while TRACKING with a confident template, a proposal that agrees
+    # with it (IOU >= template_fuse_min_iou) is chosen at accept_score_min; one that disagrees is
+    # refused on the first frame without an agreeing proposal (the template carries it), and from
+    # the next such frame on it is a re-acquisition (reacquire_score_min: appearance-gated).
     template_lead: bool = False
-    template_lead_patience_s: NonNeg = 0.5
     # Beyond the paper: the learned-online layer (companion/tracking/learned.py), a correlation filter
     # on the backbone's features of a search window.  While it sees the target (peak-to-sidelobe
     # ratio >= dcf_psr_min) it scores boxes (lambda_dcf * IOU(b_dcf, b)) and places the box; the state

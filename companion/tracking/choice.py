@@ -17,7 +17,7 @@ from companion.tracking.scoring import iou_one_to_many
 
 
 class Choice:
-    def _choose(self, boxes, s, terms, t, tmpl_box, tmpl_conf, use_tmpl):
+    def _choose(self, boxes, s, terms, tmpl_box, tmpl_conf, use_tmpl):
         """The paper's choice (+ the template layer): the best box scoring the state's threshold."""
         cfg = self.cfg
         # a confident learned template (NanoTrack) still follows the target while the state is
@@ -28,14 +28,11 @@ class Choice:
         lead = (use_tmpl and getattr(cfg, "template_lead", False) and following
                 and tmpl_box is not None and tmpl_conf >= cfg.template_min_conf)
         if lead and len(boxes):
-            # Template-led: a proposal that disagrees with a confident template is a distractor until
-            # the template has found no support for the patience time; then it must re-acquire.
+            # Template-led: a proposal that disagrees with a confident template is a distractor on
+            # the first frame without an agreeing one (the template carries it); from the next such
+            # frame on it is a re-acquisition (it must score reacquire_score_min).
             agree = iou_one_to_many(tmpl_box, boxes) >= cfg.template_fuse_min_iou
-            ds = self._disagree_since
-            if ds is None or t - ds <= cfg.template_lead_patience_s:
-                s = np.where(agree, s, -np.inf)
-            else:
-                s = np.where(agree | (s >= cfg.reacquire_score_min), s, -np.inf)
+            s = np.where(agree | (self._unsupported & (s >= cfg.reacquire_score_min)), s, -np.inf)
         best = int(np.argmax(s)) if len(s) else -1
         chosen = None
         if best >= 0 and np.isfinite(s[best]) and s[best] >= thr:
@@ -43,10 +40,8 @@ class Choice:
             self._score = float(s[best])
         self.last_terms = {k: (v[best] if best >= 0 and len(v) else 0.0) for k, v in terms.items()}
         from_proposal = chosen is not None
-        if not lead or from_proposal:  # a chosen proposal (agreeing, or a re-acquisition) ends the wait
-            self._disagree_since = None
-        elif self._disagree_since is None:
-            self._disagree_since = t
+        # a chosen proposal (agreeing, or a re-acquisition) ends the template's unsupported run
+        self._unsupported = bool(lead and not from_proposal)
         if use_tmpl:
             chosen = self.refiner.fuse(chosen, tmpl_box, tmpl_conf, following)
             if chosen is not None and not from_proposal:
@@ -59,7 +54,7 @@ class Choice:
         return (use_tmpl and getattr(self.refiner, "learned", False) and tmpl_box is not None
                 and tmpl_conf >= self.cfg.template_min_conf)
 
-    def _choose_learned(self, boxes, s, terms, res, t, tmpl_box, tmpl_conf, use_tmpl):
+    def _choose_learned(self, boxes, s, terms, res, tmpl_box, tmpl_conf, use_tmpl):
         """With the learned layer: its filter *sees* the target when its peak-to-sidelobe ratio is
         at least ``dcf_psr_min``; then it scores the boxes (``lambda_dcf * IOU(b_dcf, b)``) and the
         paper's choice runs on those scores.  The frame is *confirmed* (TRACKING) only when the filter
@@ -74,7 +69,7 @@ class Choice:
         if seen and len(boxes):
             terms["dcf"] = cfg.lambda_dcf * iou_d
             s = s + terms["dcf"]
-        chosen, best, from_proposal = self._choose(boxes, s, terms, t, tmpl_box, tmpl_conf, use_tmpl)
+        chosen, best, from_proposal = self._choose(boxes, s, terms, tmpl_box, tmpl_conf, use_tmpl)
         if not seen:  # a blind filter does not contradict a confident learned template
             return chosen, best, from_proposal, chosen is not None and self._learned_template_leads(use_tmpl, tmpl_box, tmpl_conf)
         if chosen is not None and iou_one_to_many(res.box, np.asarray(chosen, float)[None])[0] >= cfg.template_fuse_min_iou:

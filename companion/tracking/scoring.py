@@ -97,21 +97,3 @@ def combined_scores(
     s = lambda_iou * iou_last + lambda_ekf * iou_pred + lambda_map * cos
     s = np.where(valid_boxes(b), s, -np.inf)
     return s, {"iou": iou_last, "ekf": iou_pred, "map": cos}
-
-
-def centre_gate(boxes_xywh: np.ndarray, ref_box: np.ndarray, factor: float) -> np.ndarray:
-    """(N,) bool: box centre within ``factor`` reference sizes of the reference centre and area
-    within 1/factor^2 .. factor^2 of it (0 or inf = no gate)."""
-    b = np.asarray(boxes_xywh, dtype=float).reshape(-1, 4)
-    if factor <= 0 or not np.isfinite(factor) or ref_box is None:
-        return np.ones(b.shape[0], bool)
-    r = np.asarray(ref_box, dtype=float).reshape(4)
-    rc = r[:2] + 0.5 * r[2:]
-    bc = b[:, :2] + 0.5 * b[:, 2:]
-    size = max(float(np.hypot(r[2], r[3])), 1.0)
-    near = np.hypot(bc[:, 0] - rc[0], bc[:, 1] - rc[1]) <= factor * size
-    ra = max(r[2] * r[3], 1.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ar = (b[:, 2] * b[:, 3]) / ra
-    f2 = factor * factor
-    return near & (ar >= 1.0 / f2) & (ar <= f2)

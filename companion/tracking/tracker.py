@@ -9,8 +9,7 @@ chosen, loose proposal.  Every layer is switched by its weight in the profile (0
 States (``TrackState``): IDLE (no target) -> TRACKING (a box accepted this frame) -> COASTING (no
 box scored ``accept_score_min``; the EKF prediction is reported) -> LOST (coasting longer than
 ``coast_timeout_s``).  While COASTING or LOST a box must score ``reacquire_score_min`` to be
-re-acquired; the search gate widens (COASTING) and disappears (LOST), so re-acquisition is left to
-appearance.  Bad inputs (no boxes, NaN boxes, a prompt outside the image) give defined results.
+re-acquired; there is no search gate (re-acquisition is left to the scores, appearance dominating).  Bad inputs (no boxes, NaN boxes, a prompt outside the image) give defined results.
 
 Threading: ``predict`` runs at IMU rate on the app's loop thread, ``update`` on the perception
 worker.  The state lock is held only for sub-millisecond sections: ``update`` is two-phase -- a
@@ -46,7 +45,7 @@ from companion.tracking.colour import ColourIdentity
 from companion.tracking.ekf import BoxEkf
 from companion.tracking.memory import AppearanceMemory
 from companion.tracking.pixels import PixelPhase, PixelSnapshot
-from companion.tracking.scoring import box_or_none, centre_gate, combined_scores, iou_one_to_many, valid_boxes
+from companion.tracking.scoring import box_or_none, combined_scores, iou_one_to_many, valid_boxes
 
 
 class Tracker(Choice, PixelPhase):
@@ -103,7 +102,7 @@ class Tracker(Choice, PixelPhase):
         self.last_terms: dict = {}
         self._disp = np.zeros(2)  # cumulative predicted (x, y) motion of the box, px
         self._hist: collections.deque = collections.deque(maxlen=1024)  # (t_s, _disp) after each predict
-        self._disagree_since: float | None = None  # template-led: first frame with no agreeing proposal
+        self._unsupported = False  # template-led: the last frame chose no proposal (Choice._choose)
         self._candidate: np.ndarray | None = None  # learned layer: a re-detection the filter checks next frame
 
     def _estimate(self, t_s: float | None = None) -> TargetEstimate:
@@ -340,20 +339,12 @@ class Tracker(Choice, PixelPhase):
             tt = lam_t * tmpl_conf * iou_one_to_many(tmpl_box, boxes)
             s = s + tt
             terms["template"] = tt
-        # Search gate: around the prediction while tracking, wider while coasting, none when lost.
-        factor = cfg.gate_centre_factor
-        if self.state == TrackState.COASTING:
-            factor *= 2.0
-        elif self.state == TrackState.LOST:
-            factor = 0.0
-        gate = centre_gate(boxes, pred, factor) if len(boxes) else np.zeros(0, bool)
-        s = np.where(gate, s, -np.inf)
         confirmed = True
         if dcf_res is not None:
-            chosen, best, from_proposal, confirmed = self._choose_learned(boxes, s, terms, dcf_res, t, tmpl_box,
+            chosen, best, from_proposal, confirmed = self._choose_learned(boxes, s, terms, dcf_res, tmpl_box,
                                                                           tmpl_conf, use_tmpl)
         else:
-            chosen, best, from_proposal = self._choose(boxes, s, terms, t, tmpl_box, tmpl_conf, use_tmpl)
+            chosen, best, from_proposal = self._choose(boxes, s, terms, tmpl_box, tmpl_conf, use_tmpl)
         coeff, colour_ok = None, True
         if chosen is not None and self.colour is not None:
             # the colour identity layer vetoes a box whose colours are not the target's (the layers
