@@ -104,3 +104,49 @@ def test_the_estimate_does_not_follow_a_box_of_other_colours():
     assert est.state == TrackState.TRACKING
     assert abs(est.box_xywh_px[0] - target(14)[0]) < 8.0
 
+
+def test_reference_discounts_the_background_a_loose_start_box_carries():
+    """A start box half target (a thin red pole), half field: the plain histogram of that box
+    matches the field as well as the target (it cannot tell them apart); the discriminative
+    reference (colours weighted by object vs surround) matches the target and rejects a box of the
+    field's colour, and the target's box agrees again after a box of field was vetoed."""
+    from companion.tracking.colour import object_model
+
+    img = np.zeros((360, 480, 3), np.uint8)
+    img[:] = BG
+    img[100:160, 200:220] = RED  # the target: 20 x 60 px
+    start = np.array([200.0, 100.0, 40.0, 60.0])  # the right half is field
+    tight, field = np.array([200.0, 100.0, 20.0, 60.0]), np.array([300.0, 200.0, 20.0, 60.0])
+    plain = colour_hist(img, start)
+    assert abs(similarity(plain, colour_hist(img, tight)) - similarity(plain, colour_hist(img, field))) < 0.1
+    model = object_model(img, start)
+    assert model is not None and abs(model.sum() - 1) < 1e-6
+    assert similarity(model, colour_hist(img, tight)) > 0.9
+    assert similarity(model, colour_hist(img, field)) < 0.5
+    c = ColourIdentity(0.7)
+    c.start(img, start)
+    ok, k = c.check(img, tight)
+    assert ok
+    c.learn(k)
+    assert not c.check(img, field)[0]
+    assert c.check(img, start)[0], "the start box itself (half target) still agrees"
+    for bad in (None, [np.nan, 0, 10, 10], [0, 0, 0, 10], [1000, 1000, 20, 20]):
+        assert object_model(img, bad) is None
+
+
+def test_a_barely_passing_look_alike_does_not_walk_the_level_down():
+    """The level is the mean over all tracked frames: 50 frames of the target at 0.9, then 30 of a
+    look-alike passing barely at 0.65 (>= 0.7 x level) leave it at their mean (0.81), so a worse
+    one at 0.5 is vetoed -- a running mean of rate 0.05 would have fallen to 0.70 and passed it."""
+    img = np.zeros((360, 480, 3), np.uint8)
+    img[:] = BG
+    img[100:160, 200:220] = RED
+    c = ColourIdentity(0.7)
+    c.start(img, np.array([200.0, 100.0, 20.0, 60.0]))
+    for k in [0.9] * 50 + [0.65] * 30:
+        assert k >= c.ratio_min * c.level if c.level is not None else True
+        c.learn(k)
+    assert abs(c.level - (50 * 0.9 + 30 * 0.65) / 80) < 1e-9
+    assert 0.5 < c.ratio_min * c.level
+    c.learn(float("nan"))  # no coefficient: nothing learnt
+    assert c.n_learnt == 80
