@@ -72,3 +72,18 @@ def test_bad_dataset_is_a_clear_error(tmp_path, capsys):
     assert "--init" in capsys.readouterr().err
     assert main(["eval", "--dataset", str(tmp_path), "--trackers", "mil", "--starts", "0", "--out", str(tmp_path)]) == 2
     assert "--starts" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not (SOT / "BMX3").is_dir(), reason="shared/data/sot not present")
+def test_a_row_is_the_same_alone_or_beside_others(tmp_path):
+    """The detector cache shared by the companion rows must not couple them: the click row beside
+    the box row is the click row alone (each row keeps its own full-search schedule)."""
+    def click_row(inits, out):
+        args = ["eval", "--dataset", str(SOT), "--sequences", "BMX3", "--max-frames", "60", "--trackers",
+                "companion", "--init", inits, "--out", str(out), "--no-progress"]
+        assert main(args) == 0
+        return json.loads((out / "metrics.json").read_text())["sequences"]["BMX3"]["companion-click"]
+
+    alone, beside = click_row("click", tmp_path / "a"), click_row("box,click", tmp_path / "b")
+    for k in ("success_auc", "precision_20px", "false_tracking", "lost_recall"):
+        assert alone[k] == beside[k], k

@@ -53,14 +53,24 @@ class _TruthInjector:
                 r.masks = None
         return raws
 
+    def request_full_search(self) -> None:
+        ask = getattr(self.inner, "request_full_search", None)
+        if ask is not None:
+            ask()
+
 
 class CachingDetector:
     """Wraps a Detector for evaluation only: the same frame is detected by several companion
     configurations (ablation), so the live frame's feature maps are kept per frame, proposals per
     (frame, exact prior box), and the masked copy's maps per (frame, integer mask
     rectangle) cropped to a small window around the mask centre (the only place they are sampled).
-    Results are those of the wrapped detector.  ``key`` is set by the
-    caller before each frame (the frame index within the sequence); ``clear()`` between sequences.
+    Results are those of the wrapped detector run by that configuration alone: each call takes the
+    wrapped detector's own full-search decision (the embedded detector's ``full_search_every``
+    schedule and re-detection requests, which the configurations run one after another keep apart)
+    and proposals are kept per (frame, prior, full search or not) -- a configuration reusing another
+    one's whole-frame proposals on a gate-region frame (or the reverse) is another tracker.  ``key``
+    is set by the caller before each frame (the frame index within the sequence); ``clear()``
+    between sequences.
     """
 
     CROP_PX = 96  # half-size of the kept window of the masked maps, in network-input pixels
@@ -75,22 +85,31 @@ class CachingDetector:
     def clear(self):
         self._maps, self._props, self._masked = {}, {}, {}
 
+    def request_full_search(self) -> None:
+        ask = getattr(self.inner, "request_full_search", None)
+        if ask is not None:
+            ask()
+
     def _live(self, img, prior):
         k = self.key
         # exact key: the mask box is usually the chosen proposal itself, so configurations that
         # agree on the target share their proposals bit for bit
         prior_r = None if prior is None else np.asarray(prior, np.float32).reshape(4)
         pk = None if prior_r is None else prior_r.tobytes()
-        if k in self._maps and (k, pk) in self._props:
-            return self._maps[k], self._props[(k, pk)]
-        if k not in self._maps or not hasattr(self.inner, "_propose"):
+        split = all(hasattr(self.inner, a) for a in ("_take_full", "_propose", "maps_for"))
+        full = self.inner._take_full(prior_r is not None) if split else True  # counted as detect() counts it
+        if k in self._maps and (k, pk, full) in self._props:
+            return self._maps[k], self._props[(k, pk, full)]
+        if split:  # what detect() computes, in its two halves
+            if k not in self._maps:
+                self._maps[k] = self.inner.maps_for([img])[0]
+            b, sc, pri = self.inner._propose(img, prior_r, full)
+            props = (b, sc, pri, None)
+        else:
             r = self.inner.detect([img], prior_box_xywh_px=prior_r, need_boxes=[True])[0]
             self._maps[k] = r.maps
             props = (r.boxes_xywh_px, r.scores, r.priority, r.masks)
-        else:
-            b, sc, pri = self.inner._propose(img, prior_r)
-            props = (b, sc, pri, None)
-        self._props[(k, pk)] = props
+        self._props[(k, pk, full)] = props
         return self._maps[k], props
 
     def _masked_maps(self, img, prior):
@@ -178,6 +197,12 @@ class CompanionAdapter:
         det = self._process(image, t_s, truth, self.tracker.mask_box())
         est = self.tracker.update(det, image_bgr=image)
         self.states.append(est.state.value)
+        if est.state in (TrackState.COASTING, TrackState.LOST):
+            # re-detection, as the app's perception worker asks it: the next frame's proposals
+            # search the whole frame, not only around the (possibly wrong) prediction
+            ask = getattr(getattr(self.perception, "detector", None), "request_full_search", None)
+            if ask is not None:
+                ask()
         if est.state == TrackState.TRACKING and est.measured_box_xywh_px is not None:
             return est.measured_box_xywh_px
         if est.state == TrackState.COASTING:
