@@ -207,4 +207,6 @@ def test_a_template_field_only_another_backend_reads_is_refused():
     with pytest.raises(ValidationError, match="csrt_admm_iterations"):
         TrackerConfig(template_backend="ncc", csrt_admm_iterations=3)  # a CSRT parameter, no CSRT
     TrackerConfig(template_backend="off", csrt_admm_iterations=3)
+    with pytest.raises(ValidationError, match="csrt_use_segmentation"):
+        TrackerConfig(template_backend="nanotrack", template_weights_dir="w", csrt_use_segmentation=False)
     TrackerConfig(template_backend="ncc", template_search_factor=4.0)

@@ -40,7 +40,8 @@ def _csrt_boxes(cfg, frames):
     return [layer.locate(f, None)[0] for f in frames[1:]]
 
 
-@pytest.mark.parametrize("field,value", [("csrt_admm_iterations", 1), ("csrt_admm_iterations", 2)])
+@pytest.mark.parametrize("field,value", [("csrt_admm_iterations", 1), ("csrt_admm_iterations", 2),
+                                         ("csrt_use_segmentation", False)])
 def test_csrt_parameters_act(field, value):
     """The tracker.csrt_* fields are OpenCV's TrackerCSRT_Params: the schema's defaults track as a
     plain TrackerCSRT_create(); each field set otherwise changes the boxes."""
@@ -48,7 +49,7 @@ def test_csrt_parameters_act(field, value):
         pytest.skip("no CSRT in this OpenCV")
     tex = np.repeat(np.repeat(np.random.default_rng(5).integers(0, 255, (15, 12, 3), dtype=np.uint8), 10, 0), 10, 1)
     frames = []
-    for k in range(4):
+    for k in range(8):  # 8 frames: segmentation's effect shows from the 7th
         img = np.full((300, 400, 3), 90, np.uint8)
         img[40 + 3 * k:190 + 3 * k, 60 + 4 * k:180 + 4 * k] = tex[:150, :120]
         frames.append(img)

@@ -10,7 +10,7 @@ from companion.config._base import NonNeg, Pos, Unit, _Section
 
 # --------------------------------------------------------------------------- tracker
 # the tracker.csrt_* fields -> the cv2.TrackerCSRT_Params attribute each sets (tracking/template.py)
-CSRT_PARAMS = {"csrt_admm_iterations": "admm_iterations"}
+CSRT_PARAMS = {"csrt_admm_iterations": "admm_iterations", "csrt_use_segmentation": "use_segmentation"}
 
 
 class EkfConfig(_Section):
@@ -57,6 +57,10 @@ class TrackerConfig(_Section):
     # TrackerCSRT_Params.admm_iterations; OpenCV's default 4).  CSRT's update is the largest single
     # part of the tracking path's CPU per frame (README "Speed of the tracking path").
     csrt_admm_iterations: Annotated[int, Field(ge=1)] = 4
+    # csrt: its colour segmentation of the target (a foreground / background hue histogram mask on
+    # the filter; OpenCV's TrackerCSRT_Params.use_segmentation, default true).  It converts the
+    # whole frame to HSV and segments the window on every frame.
+    csrt_use_segmentation: bool = True
     # Template-led association: while TRACKING with a confident template, a proposal that agrees
     # with it (IOU >= template_fuse_min_iou) is chosen at accept_score_min; one that disagrees is
     # refused on the first frame without an agreeing proposal (the template carries it), and from
