@@ -41,12 +41,14 @@ def test_no_autopilot_exit_2(tmp_path):
 
 @pytest.mark.parametrize("section,words", [
     ('[perception]\nbackend = "fastsam"\nweights_path = "missing.pt"\n', "perception"),
-    ('[tracker]\ntemplate_backend = "nanotrack"\ntemplate_weights_dir = "no/such/dir"\n', "nanotrack weights folder"),
+    # nanotrack extends indoor and resets its CSRT-only settings (a profile switching an indoor
+    # profile to nanotrack is refused for those, by name: test_config)
+    ('extends = "nanotrack"\n[tracker]\ntemplate_weights_dir = "no/such/dir"\n', "nanotrack weights folder"),
 ])
 def test_bad_weights_exit_2(tmp_path, section, words):
     (tmp_path / "img").mkdir()
     cv2.imwrite(str(tmp_path / "img" / "0.png"), np.zeros((544, 960, 3), np.uint8))
     prof = tmp_path / "p.toml"
-    prof.write_text('extends = "indoor"\n' + section)
+    prof.write_text(section if section.startswith("extends") else 'extends = "indoor"\n' + section)
     r = run("--profile", str(prof), "--camera", str(tmp_path / "img"))
     assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
