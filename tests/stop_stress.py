@@ -57,7 +57,9 @@ class Scenario:
 
 
 SCENARIOS: dict[str, Scenario] = {
-    "starting": Scenario("starting", 0.8),
+    # start-up (the "starting" line to "connecting") lasts ~0.1 s on a quiet host: a delay of U(0, 0.8)
+    # s landed there in ~1 run of 7 and left the state uncovered in about one stress run of three
+    "starting": Scenario("starting", 0.08),
     "connecting": Scenario("connecting", 0.6, link_off_first=True),
     "waiting": Scenario("WAITING_FOR_TARGET", 0.6, prompt=False),
     "streaming": Scenario("ARMED_STREAMING", 1.1),
