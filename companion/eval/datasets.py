@@ -59,10 +59,11 @@ class Sequence:
         ok = np.isfinite(g).all(axis=1) & (g[:, 2] > 0) & (g[:, 3] > 0)
         out, seen = [], set()
         for i in range(k):
-            idx = np.flatnonzero(ok[int(i * len(self) / k):])
+            lo = int(i * len(self) / k)
+            idx = np.flatnonzero(ok[lo:])
             if not len(idx):
                 continue
-            f = int(i * len(self) / k) + int(idx[0])
+            f = lo + int(idx[0])
             if f in seen or len(self) - f < 2:
                 continue
             seen.add(f)

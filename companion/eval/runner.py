@@ -33,6 +33,14 @@ class TrackerSpec:
     init: str = "box"  # companion: "box" (the first annotated box) or "click" (its centre)
 
 
+def request_full_search(detector) -> None:
+    """Ask ``detector`` for a whole-frame search on its next frame, where it has one (the embedded
+    detector; the wrappers below pass it on)."""
+    ask = getattr(detector, "request_full_search", None)
+    if ask is not None:
+        ask()
+
+
 class _TruthInjector:
     """Wraps a Detector: the annotated box of the current frame joins image 0's proposals."""
 
@@ -54,9 +62,7 @@ class _TruthInjector:
         return raws
 
     def request_full_search(self) -> None:
-        ask = getattr(self.inner, "request_full_search", None)
-        if ask is not None:
-            ask()
+        request_full_search(self.inner)
 
 
 class CachingDetector:
@@ -86,9 +92,7 @@ class CachingDetector:
         self._maps, self._props, self._masked = {}, {}, {}
 
     def request_full_search(self) -> None:
-        ask = getattr(self.inner, "request_full_search", None)
-        if ask is not None:
-            ask()
+        request_full_search(self.inner)
 
     def _live(self, img, prior):
         k = self.key
@@ -200,9 +204,7 @@ class CompanionAdapter:
         if est.state in (TrackState.COASTING, TrackState.LOST):
             # re-detection, as the app's perception worker asks it: the next frame's proposals
             # search the whole frame, not only around the (possibly wrong) prediction
-            ask = getattr(getattr(self.perception, "detector", None), "request_full_search", None)
-            if ask is not None:
-                ask()
+            request_full_search(getattr(self.perception, "detector", None))
         if est.state == TrackState.TRACKING and est.measured_box_xywh_px is not None:
             return est.measured_box_xywh_px
         if est.state == TrackState.COASTING:
