@@ -9,7 +9,8 @@ chosen, loose proposal.  Every layer is switched by its weight in the profile (0
 States (``TrackState``): IDLE (no target) -> TRACKING (a box accepted this frame) -> COASTING (no
 box scored ``accept_score_min``; the EKF prediction is reported) -> LOST (coasting longer than
 ``coast_timeout_s``).  While COASTING or LOST a box must score ``reacquire_score_min`` to be
-re-acquired; there is no search gate (re-acquisition is left to the scores, appearance dominating).  Bad inputs (no boxes, NaN boxes, a prompt outside the image) give defined results.
+re-acquired; there is no search gate (re-acquisition is left to the scores, appearance
+dominating).  Bad inputs (no boxes, NaN boxes, a prompt outside the image) give defined results.
 
 Threading: ``predict`` runs at IMU rate on the app's loop thread, ``update`` on the perception
 worker.  The state lock is held only for sub-millisecond sections: ``update`` is two-phase -- a
@@ -317,6 +318,14 @@ class Tracker(Choice, PixelPhase):
             dcf_prior[:2] = p[:2] - self._motion_since(t) + self.ekf.velocity * ahead + p[2:] / 2 - prior[2:] / 2
         return PixelSnapshot(self._gen, use_tmpl, use_dcf, prior, dcf_prior)
 
+    def _follow(self, chosen: np.ndarray, lag: np.ndarray) -> None:
+        """The estimate takes ``chosen`` (this frame's box, moved forward by ``lag`` to the state's
+        time) and it becomes the last box the lambda_iou term compares with."""
+        z = chosen.copy()
+        z[:2] += lag
+        self.ekf.update(z)
+        self._last_box = chosen
+
     def _commit(self, detections: Detections, t: float, tmpl_box, tmpl_conf: float, use_tmpl: bool, dcf_res=None,
                 image_bgr=None):
         """Under the state lock: score, choose, fuse; returns (estimate, box for the layers to learn)."""
@@ -359,10 +368,7 @@ class Tracker(Choice, PixelPhase):
             # neighbour, and following it ratchets the estimate (and the lambda_iou / lambda_ekf terms)
             # away from where the target reappears: the estimate coasts on the filter's motion instead.
             if colour_ok:
-                z = chosen.copy()
-                z[:2] += lag
-                self.ekf.update(z)
-                self._last_box = chosen
+                self._follow(chosen, lag)
             if self.state == TrackState.TRACKING:
                 self.state = TrackState.COASTING
             self._advance(t, None)
@@ -374,10 +380,8 @@ class Tracker(Choice, PixelPhase):
             self._advance(t, None)  # applies the timeout
             self._measured = None
             return self._estimate(t), None
-        # Accepted: EKF update (the box moved forward to the state's time), appearance memory.
-        z = chosen.copy()
-        z[:2] += lag
-        self.ekf.update(z)
+        # Accepted: EKF update, appearance memory.
+        self._follow(chosen, lag)
         feat = None
         if from_proposal and feats is not None:
             feat = feats[best]
@@ -387,7 +391,6 @@ class Tracker(Choice, PixelPhase):
         self.memory.update(feat)
         if self.colour is not None:
             self.colour.learn(coeff)
-        self._last_box = chosen
         self._measured = chosen.copy()
         self._t_update = t
         self._frame_seq = int(detections.frame_seq)
