@@ -129,6 +129,9 @@ class TargetEstimate:
     measured_box_xywh_px: np.ndarray | None = None  # the detection chosen in the last frame
     frame_seq: int = -1  # the frame of the last association
     since_update_s: float = 0.0  # time since the last association
+    # a hint for the detector, carried here rather than asked of the tracker: the next frame's
+    # proposals should search the whole frame (re-detection: the target is not where it is believed)
+    full_search: bool = False
 
     @property
     def centre_px(self) -> np.ndarray:

@@ -20,12 +20,15 @@ class Perception(Protocol):
 
     ``mask_box_xywh_px``: the box whose target-masked copy of the frame is batched with the frame
     (the paper's masked re-feed); its feature comes back as ``Detections.target_feature``.
+    ``full_search``: the tracker's hint (``TargetEstimate.full_search``) that this frame's
+    proposals search the whole frame, not only around the mask box (re-detection).
     Called from a worker thread, one frame at a time.
     """
 
     name: str
 
-    def process(self, frame: Frame, mask_box_xywh_px: np.ndarray | None = None) -> Detections: ...
+    def process(self, frame: Frame, mask_box_xywh_px: np.ndarray | None = None,
+                full_search: bool = False) -> Detections: ...
 
 
 @runtime_checkable

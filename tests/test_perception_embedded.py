@@ -245,8 +245,7 @@ def test_full_search_every_and_request():
     assert det._take_full(False) and det._take_full(False)  # no prior (no target): always the whole frame
     assert det._take_full(True) is True  # ... and a new target's first frame with a prior is a full search
     assert det._take_full(True) is False
-    det.request_full_search()
-    assert det._take_full(True) is True and det._take_full(True) is False
+    assert det._take_full(True, requested=True) is True and det._take_full(True) is False  # the tracker's hint
     assert all(EmbeddedDetector((64, 64), full_search_every=1, parallel=False)._take_full(True) for _ in range(3))
 
 
@@ -264,6 +263,24 @@ def test_gate_region_proposals_keep_the_target():
     # region boxes stay near the prior (+-5 prior sizes)
     c = br[:, :2] + br[:, 2:] / 2
     assert np.all(np.abs(c[:, 0] - 470) <= 5 * 40 + 1) and np.all(np.abs(c[:, 1] - 280) <= 5 * 60 + 1)
+
+
+def test_the_full_search_hint_widens_the_proposals_of_that_frame():
+    """``process(frame, mask, full_search=True)`` (the tracker's re-detection hint) makes that
+    frame's proposals search the whole frame between the detector's own full searches; the next
+    frame is back on the gate region."""
+    from companion.perception.base import DetectorPerception
+    from companion.perception.embedded import EmbeddedDetector
+
+    img, box = big_scene(), np.array([450, 250, 40, 60], np.float32)
+    frame = Frame(t_s=0.0, seq=0, image_bgr=img)
+    p = DetectorPerception(EmbeddedDetector((320, 192), full_search_every=100))
+    full = []
+    for hint in (False, False, True, False):
+        p.process(frame, box, full_search=hint)
+        full.append(p.last_stages["full_search"])
+    p.detector.close()
+    assert full == [1.0, 0.0, 1.0, 0.0]
 
 
 def test_live_region_keeps_boxes_and_close_features():

@@ -232,3 +232,17 @@ def test_layers_learn_nothing_from_a_box_the_learned_layer_does_not_confirm():
     np.testing.assert_allclose(tr.predict(1.6, None).box_xywh_px[0], 196, atol=4)  # the estimate followed it
     assert tr.learned.filter.frames <= learnt + 2  # at most the frames still confirmed as it left
     assert np.abs(tr.refiner._tmpl - tmpl).mean() < 0.5 * np.abs(tmpl - tmpl.mean()).mean()
+
+
+def test_the_estimate_asks_for_a_full_search_while_the_target_is_not_seen():
+    """The re-detection hint travels in the estimate: a whole-frame search is asked for while
+    COASTING or LOST (the prediction may be wrong), never while TRACKING or IDLE."""
+    cfg = TrackerConfig(coast_timeout_s=0.5)
+    tr = Tracker(cfg, None)
+    assert not tr.predict(0.0, None).full_search  # idle
+    assert not tr.select_box(_target(0), _dets(0.0, 0, [_target(0)])).full_search
+    assert not tr.update(_dets(0.1, 1, [_target(1)])).full_search
+    est = tr.update(Detections.empty(0.2, 2, (640, 480)))
+    assert est.state == TrackState.COASTING and est.full_search
+    est = tr.predict(1.0, None)
+    assert est.state == TrackState.LOST and est.full_search

@@ -1,10 +1,10 @@
 """The perception stage: newest frame -> detections -> the tracker, in three synchronous steps.
 
-``capture(frame)`` (the frame is the app's newest; the mask box for the re-feed is read from the
-tracker), ``detect(frame, mask)`` (``perception.process``; errors counted, never raised) and
-``deliver(frame, detections)`` (a pending point prompt -> ``tracker.select_point``, else
-``tracker.update``; a coasting / lost target asks the detector for a whole-frame search on the
-next frame).  The real-time supervisor runs the three back to back in a worker thread
+``capture(frame)`` (the frame is the app's newest; -> the detector's hints for it: the mask box for
+the re-feed, read from the tracker, and the last estimate's ``full_search`` -- a coasting / lost
+target asks for a whole-frame search), ``detect(frame, hints)`` (``perception.process``; errors
+counted, never raised) and ``deliver(frame, detections)`` (a pending point prompt ->
+``tracker.select_point``, else ``tracker.update``).  The real-time supervisor runs the three back to back in a worker thread
 (:meth:`PerceptionStage.run_worker`, newest frame only, nothing blocks the control loop); the
 lockstep simulator runs ``capture`` + ``detect`` at the camera instant and ``deliver`` after the
 modelled perception latency.  The tracker sits behind the app's lock (or its own, see
@@ -17,10 +17,21 @@ import functools
 import inspect
 import logging
 from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
+
+import numpy as np
 
 from companion.messages import Detections, Frame, TrackState
 
 log = logging.getLogger("companion.app")
+
+
+class Hints(NamedTuple):
+    """What the detector is told about a frame: the box to mask in its re-feed, and whether its
+    proposals search the whole frame (the tracker's re-detection hint, ``TargetEstimate.full_search``)."""
+
+    mask_box_xywh_px: np.ndarray
+    full_search: bool
 
 
 @functools.lru_cache(maxsize=64)
@@ -57,8 +68,8 @@ class PerceptionStage:
         except RuntimeError:  # the interpreter is shutting down: update() does the work itself
             return None
 
-    def capture(self, frame: Frame):
-        """Take ``frame`` as the newest; -> the box to mask in its re-feed (None: no target)."""
+    def capture(self, frame: Frame) -> Hints | None:
+        """Take ``frame`` as the newest; -> the detector's hints for it (None: no target)."""
         app = self.app
         app.last_frame_t_s = app.clock.now()
         app.frame = frame
@@ -68,15 +79,19 @@ class PerceptionStage:
         if app.perception is None or trk is None or not app.selected:
             return None
         with app.tracker_guard():
-            return trk.mask_box()
+            mask = trk.mask_box()
+        est = app.estimate
+        return None if mask is None else Hints(mask, bool(est is not None and est.full_search))
 
-    def detect(self, frame: Frame, mask) -> Detections | None:
+    def detect(self, frame: Frame, hints: Hints | None) -> Detections | None:
         app = self.app
         if app.perception is None:
             return None
-        pixels = self._prepare(frame) if mask is not None else None
+        pixels = self._prepare(frame) if hints is not None else None
         try:
-            return app.perception.process(frame, mask)
+            if hints is None:
+                return app.perception.process(frame)
+            return app.perception.process(frame, hints.mask_box_xywh_px, full_search=hints.full_search)
         except Exception as e:
             app.counters.perception_errors += 1
             if app.counters.perception_errors <= 3:
@@ -120,19 +135,13 @@ class PerceptionStage:
             app.counters.tracker_errors += 1
             log.error("tracker update failed: %s", e)
         if est is not None:
-            app.estimate = est
+            app.estimate = est  # its full_search hint goes with the next frame (capture)
             app.notify("on_estimate", est)
-            if est.state in (TrackState.COASTING, TrackState.LOST):
-                # re-detection: the next frame's proposals search the whole frame, not only
-                # around the (possibly wrong) prediction
-                ask = getattr(getattr(app.perception, "detector", None), "request_full_search", None)
-                if ask is not None:
-                    ask()
 
     def process(self, frame: Frame) -> None:
         """All three steps, now."""
-        mask = self.capture(frame)
-        dets = self.detect(frame, mask)
+        hints = self.capture(frame)
+        dets = self.detect(frame, hints)
         if dets is not None:
             self.deliver(frame, dets)
 

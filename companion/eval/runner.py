@@ -33,14 +33,6 @@ class TrackerSpec:
     init: str = "box"  # companion: "box" (the first annotated box) or "click" (its centre)
 
 
-def request_full_search(detector) -> None:
-    """Ask ``detector`` for a whole-frame search on its next frame, where it has one (the embedded
-    detector; the wrappers below pass it on)."""
-    ask = getattr(detector, "request_full_search", None)
-    if ask is not None:
-        ask()
-
-
 class _TruthInjector:
     """Wraps a Detector: the annotated box of the current frame joins image 0's proposals."""
 
@@ -50,8 +42,9 @@ class _TruthInjector:
         self.mask_fill_bgr = inner.mask_fill_bgr
         self.truth = None
 
-    def detect(self, images, prior_box_xywh_px=None, need_boxes=None):
-        raws = self.inner.detect(images, prior_box_xywh_px=prior_box_xywh_px, need_boxes=need_boxes)
+    def detect(self, images, prior_box_xywh_px=None, need_boxes=None, full_search=False):
+        raws = self.inner.detect(images, prior_box_xywh_px=prior_box_xywh_px, need_boxes=need_boxes,
+                                 full_search=full_search)
         if self.truth is not None and np.all(np.isfinite(self.truth)):
             r = raws[0]
             r.boxes_xywh_px = np.concatenate([np.asarray(r.boxes_xywh_px, np.float32).reshape(-1, 4),
@@ -61,9 +54,6 @@ class _TruthInjector:
                 r.masks = None
         return raws
 
-    def request_full_search(self) -> None:
-        request_full_search(self.inner)
-
 
 class CachingDetector:
     """Wraps a Detector for evaluation only: the same frame is detected by several companion
@@ -72,7 +62,7 @@ class CachingDetector:
     rectangle) cropped to a small window around the mask centre (the only place they are sampled).
     Results are those of the wrapped detector run by that configuration alone: each call takes the
     wrapped detector's own full-search decision (the embedded detector's ``full_search_every``
-    schedule and re-detection requests, which the configurations run one after another keep apart)
+    schedule and the call's re-detection hint, which the configurations run one after another keep apart)
     and proposals are kept per (frame, prior, full search or not) -- a configuration reusing another
     one's whole-frame proposals on a gate-region frame (or the reverse) is another tracker.  ``key``
     is set by the caller before each frame (the frame index within the sequence); ``clear()``
@@ -91,17 +81,14 @@ class CachingDetector:
     def clear(self):
         self._maps, self._props, self._masked = {}, {}, {}
 
-    def request_full_search(self) -> None:
-        request_full_search(self.inner)
-
-    def _live(self, img, prior):
+    def _live(self, img, prior, requested: bool):
         k = self.key
         # exact key: the mask box is usually the chosen proposal itself, so configurations that
         # agree on the target share their proposals bit for bit
         prior_r = None if prior is None else np.asarray(prior, np.float32).reshape(4)
         pk = None if prior_r is None else prior_r.tobytes()
         split = all(hasattr(self.inner, a) for a in ("_take_full", "_propose", "maps_for"))
-        full = self.inner._take_full(prior_r is not None) if split else True  # counted as detect() counts it
+        full = self.inner._take_full(prior_r is not None, requested) if split else True  # counted as detect() counts it
         if k in self._maps and (k, pk, full) in self._props:
             return self._maps[k], self._props[(k, pk, full)]
         if split:  # what detect() computes, in its two halves
@@ -110,7 +97,7 @@ class CachingDetector:
             b, sc, pri = self.inner._propose(img, prior_r, full)
             props = (b, sc, pri, None)
         else:
-            r = self.inner.detect([img], prior_box_xywh_px=prior_r, need_boxes=[True])[0]
+            r = self.inner.detect([img], prior_box_xywh_px=prior_r, need_boxes=[True], full_search=requested)[0]
             self._maps[k] = r.maps
             props = (r.boxes_xywh_px, r.scores, r.priority, r.masks)
         self._props[(k, pk, full)] = props
@@ -139,10 +126,10 @@ class CachingDetector:
         self._masked[mk] = out
         return out
 
-    def detect(self, images, prior_box_xywh_px=None, need_boxes=None):
+    def detect(self, images, prior_box_xywh_px=None, need_boxes=None, full_search=False):
         from companion.perception.base import RawDetections
 
-        maps, (b, sc, pri, masks) = self._live(images[0], prior_box_xywh_px)
+        maps, (b, sc, pri, masks) = self._live(images[0], prior_box_xywh_px, full_search)
         out = [RawDetections(boxes_xywh_px=b, scores=sc, maps=maps, masks=masks, priority=pri)]
         for im in images[1:]:
             out.append(RawDetections(boxes_xywh_px=np.zeros((0, 4), np.float32), scores=np.zeros(0, np.float32),
@@ -171,9 +158,10 @@ class CompanionAdapter:
             raise ValueError(f"init must be 'box' or 'click', not {init!r}")
         self.init_mode = init
         self.seq = 0
+        self._full = False  # the last estimate's full_search hint
         self.states: list[str] = []
 
-    def _process(self, image, t_s, truth, mask):
+    def _process(self, image, t_s, truth, mask, full_search=False):
         if self.injector is not None:
             self.injector.truth = truth
         cache = self.injector.inner if self.injector is not None else getattr(self.perception, "detector", None)
@@ -181,11 +169,12 @@ class CompanionAdapter:
             cache.key = self.seq
         frame = Frame(t_s=t_s, seq=self.seq, image_bgr=image)
         self.seq += 1
-        return self.perception.process(frame, mask)
+        return self.perception.process(frame, mask, full_search=full_search)
 
     def init(self, image, box_xywh, t_s=0.0, truth=None):
         self.tracker.release()
         self.seq = 0
+        self._full = False
         det = self._process(image, t_s, truth if truth is not None else box_xywh, None)
         c = np.asarray(box_xywh, float)
         if self.init_mode == "box":
@@ -198,13 +187,11 @@ class CompanionAdapter:
         return est.measured_box_xywh_px
 
     def track(self, image, t_s=0.0, truth=None):
-        det = self._process(image, t_s, truth, self.tracker.mask_box())
+        # the last estimate's re-detection hint goes with this frame, as in the app's perception stage
+        det = self._process(image, t_s, truth, self.tracker.mask_box(), self._full)
         est = self.tracker.update(det, image_bgr=image)
+        self._full = est.full_search
         self.states.append(est.state.value)
-        if est.state in (TrackState.COASTING, TrackState.LOST):
-            # re-detection, as the app's perception worker asks it: the next frame's proposals
-            # search the whole frame, not only around the (possibly wrong) prediction
-            request_full_search(getattr(self.perception, "detector", None))
         if est.state == TrackState.TRACKING and est.measured_box_xywh_px is not None:
             return est.measured_box_xywh_px
         if est.state == TrackState.COASTING:

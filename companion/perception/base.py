@@ -71,7 +71,9 @@ class Detector(Protocol):
 
     ``prior_box_xywh_px``: the previous / mask box of image 0, if any (a proposal backend may gate
     and refine around it; a network ignores it).  ``need_boxes[i]`` False: only image i's feature
-    maps are wanted (the masked copy).  ``mask_fill_bgr``: the neutral colour of masked pixels.
+    maps are wanted (the masked copy).  ``full_search``: image 0's proposals search the whole
+    frame whatever the detector's own schedule (a re-detection; a network always sees it whole).
+    ``mask_fill_bgr``: the neutral colour of masked pixels.
     """
 
     name: str
@@ -82,6 +84,7 @@ class Detector(Protocol):
         images: Sequence[np.ndarray],
         prior_box_xywh_px: np.ndarray | None = None,
         need_boxes: Sequence[bool] | None = None,
+        full_search: bool = False,
     ) -> list[RawDetections]: ...
 
 
@@ -157,7 +160,8 @@ class DetectorPerception:
         # proposals / backbone passes, which overlap in its threads), then sampling and the total
         self.last_stages: dict[str, float] = {}
 
-    def process(self, frame: Frame, mask_box_xywh_px: np.ndarray | None = None) -> Detections:
+    def process(self, frame: Frame, mask_box_xywh_px: np.ndarray | None = None,
+                full_search: bool = False) -> Detections:
         t0 = time.perf_counter()
         img = frame.image_bgr
         if not isinstance(img, np.ndarray) or img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
@@ -172,9 +176,10 @@ class DetectorPerception:
             images.append(masked_copy(img, mask, self.detector.mask_fill_bgr))
         try:
             if own:  # the detector re-feeds the masked copy itself, in the same call (embedded: a crop)
-                raws = [self.detector.detect_masked(img, mask, prior_box_xywh_px=mask)]
+                raws = [self.detector.detect_masked(img, mask, prior_box_xywh_px=mask, full_search=full_search)]
             else:
-                raws = self.detector.detect(images, prior_box_xywh_px=mask, need_boxes=[True, False][: len(images)])
+                raws = self.detector.detect(images, prior_box_xywh_px=mask, need_boxes=[True, False][: len(images)],
+                                            full_search=full_search)
         except PerceptionError:
             raise
         except Exception as e:  # cv2.error, RuntimeError (torch / onnxruntime), ValueError: one clear error type

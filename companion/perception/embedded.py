@@ -18,8 +18,8 @@ what the tracker receives:
   are padded by replication at every layer (continuing the flat fill).  The paper's "same batch"
   property -- this frame's target feature with no extra latency -- is kept; when the crop is the
   whole input it is literally stacked into the live frame's batch tensor.
-* between full-frame searches (every ``full_search_every``-th frame with a prior, or after
-  :meth:`EmbeddedDetector.request_full_search`) proposals cover only the gate's region
+* between full-frame searches (every ``full_search_every``-th frame with a prior, or when the
+  call asks for one: ``full_search``, the tracker's re-detection hint) proposals cover only the gate's region
   (``ProposalGenerator.propose_prioritised(full=False)``); without a prior every frame is a full search.
 * ``live_region`` (profile default on): on those frames the live backbone pass also covers only that
   region + 32 px; every returned box lies inside it.
@@ -91,7 +91,6 @@ class EmbeddedDetector:
         self.live_region_margin_px = int(live_region_margin_px)
         self.full_search_every = max(int(full_search_every), 1)
         self._since_full = 10 ** 9  # the first frame with a prior is a full search
-        self._full_requested = False
         self._full_lock = threading.Lock()
         # wall seconds of the last detect_masked() by stage (proposals and the two backbone passes
         # overlap: they run in two threads); read by DetectorPerception / companion bench
@@ -108,23 +107,17 @@ class EmbeddedDetector:
             stages[key] = time.perf_counter() - t0
             stages[key[:-2] + "_cpu_s"] = time.thread_time() - c0
 
-    def request_full_search(self) -> None:
-        """Make the next frame with a prior search the whole frame (re-detection), thread-safe."""
-        with self._full_lock:
-            self._full_requested = True
-
-    def _take_full(self, has_prior: bool) -> bool:
+    def _take_full(self, has_prior: bool, requested: bool = False) -> bool:
         """Whether this frame's proposals search the whole frame (and count it).  A frame without
         a prior (no target) restarts the count: the next target's first frame with a prior is a
         full search, as the first target's is -- not wherever the previous target's count stood
         (that made a target's proposals, and an eval sequence's result, depend on how many frames
         the targets before it had)."""
         with self._full_lock:
-            full = (not has_prior or self._full_requested or self.full_search_every <= 1
+            full = (not has_prior or requested or self.full_search_every <= 1
                     or self._since_full + 1 >= self.full_search_every)
             if has_prior:
                 self._since_full = 0 if full else self._since_full + 1
-                self._full_requested = False
             else:
                 self._since_full = 10 ** 9
             return full
@@ -212,7 +205,7 @@ class EmbeddedDetector:
         return (origin[0] > 0, origin[0] + cw < w, origin[1] > 0, origin[1] + ch < h)
 
     def detect_masked(self, image: np.ndarray, mask_box_xywh_px: np.ndarray,
-                      prior_box_xywh_px: np.ndarray | None = None) -> RawDetections:
+                      prior_box_xywh_px: np.ndarray | None = None, full_search: bool = False) -> RawDetections:
         """The tracking path: one frame's boxes and maps plus ``target_maps``, the maps of its
         target-masked copy (cropped to the box + margin, see the module docstring), from one call.
         ``mask_box_xywh_px`` must already be clipped to the image."""
@@ -220,7 +213,7 @@ class EmbeddedDetector:
         st: dict[str, float] = {}
         H, W = image.shape[:2]
         w, h = self.feature_input_wh
-        full = self._take_full(prior_box_xywh_px is not None)
+        full = self._take_full(prior_box_xywh_px is not None, full_search)
         prop = (self._pool.submit(self._timed, st, "proposals_s", self._propose, image, prior_box_xywh_px, full)
                 if self._pool is not None else None)
         small = self._small(image)
@@ -246,13 +239,14 @@ class EmbeddedDetector:
                              target_maps=FeatureMaps(maps=tmaps, scale_xy=scale, offset_xy=(-float(cx0), -float(cy0))))
 
     def detect(self, images: Sequence[np.ndarray], prior_box_xywh_px: np.ndarray | None = None,
-               need_boxes: Sequence[bool] | None = None) -> list[RawDetections]:
+               need_boxes: Sequence[bool] | None = None, full_search: bool = False) -> list[RawDetections]:
         if not images:
             return []
         t0 = time.perf_counter()
         need = list(need_boxes) if need_boxes is not None else [True] * len(images)
         priors = [prior_box_xywh_px if i == 0 else None for i in range(len(images))]
-        fulls = [self._take_full(priors[i] is not None) if need[i] else True for i in range(len(images))]
+        fulls = [self._take_full(priors[i] is not None, full_search and i == 0) if need[i] else True
+                 for i in range(len(images))]
         futures = {}
         for i, im in enumerate(images):
             if need[i] and self._pool is not None:

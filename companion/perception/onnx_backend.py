@@ -66,7 +66,7 @@ class OnnxDetector:
         return dict(zip(OUTPUT_NAMES, self.session.run(None, {self.input_name: batch_nchw})))
 
     def detect(self, images: Sequence[np.ndarray], prior_box_xywh_px: np.ndarray | None = None,
-               need_boxes: Sequence[bool] | None = None) -> list[RawDetections]:
+               need_boxes: Sequence[bool] | None = None, full_search: bool = False) -> list[RawDetections]:
         if not images:
             return []
         need = list(need_boxes) if need_boxes is not None else [True] * len(images)

@@ -22,7 +22,8 @@ class OraclePerception:
         self.noise_px = float(noise_px)
         self._rng = np.random.default_rng(seed)
 
-    def process(self, frame: Frame, mask_box_xywh_px: np.ndarray | None = None) -> Detections:
+    def process(self, frame: Frame, mask_box_xywh_px: np.ndarray | None = None,
+                full_search: bool = False) -> Detections:
         t0 = time.perf_counter()
         size = frame.size_wh_px
         empty = Detections.empty(frame.t_s, frame.seq, size)

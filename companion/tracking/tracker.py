@@ -116,7 +116,8 @@ class Tracker(Choice, PixelPhase):
             t_s=t, state=self.state, box_xywh_px=self.ekf.box, velocity_pxps=self.ekf.velocity,
             score=float(self._score),
             measured_box_xywh_px=None if self._measured is None else self._measured.copy(),
-            frame_seq=self._frame_seq, since_update_s=since)
+            frame_seq=self._frame_seq, since_update_s=since,
+            full_search=self.state in (TrackState.COASTING, TrackState.LOST))
 
     def _start(self, box: np.ndarray, t_s: float, feature, frame_seq: int) -> TargetEstimate:
         self.ekf.init(box)

@@ -150,21 +150,21 @@ class LockstepFlight:
         self._finished = False
 
     # ------------------------------------------------------------------ perception
-    def _detect(self, frame, mask):
+    def _detect(self, frame, hints):
         t0 = time.perf_counter()
-        dets = self.app.stage.detect(frame, mask)
+        dets = self.app.stage.detect(frame, hints)
         self.detect_wall_s.append(time.perf_counter() - t0)
         return dets
 
     def _start_perception(self, frame, t_ns: int) -> None:
-        mask = self.app.stage.capture(frame)  # at the camera instant, as before
+        hints = self.app.stage.capture(frame)  # at the camera instant, as before
         if self.latency == "measured":  # the delivery time is this detection's wall time: wait for it
-            dets = self._detect(frame, mask)
+            dets = self._detect(frame, hints)
             lat = self.detect_wall_s[-1] / self.speedup
         else:  # delivered latency_model_s later whatever the host does: detect meanwhile
             if self._detect_pool is None:
                 self._detect_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lockstep-detect")
-            dets = self._detect_pool.submit(self._detect, frame, mask)
+            dets = self._detect_pool.submit(self._detect, frame, hints)
             lat = self.latency_model_s
         self.modelled_latency_s.append(lat)
         self._busy = True
