@@ -102,3 +102,25 @@ def test_bad_clicks_and_no_image():
     nan = _dets([[np.nan, 0, 10, 10], [0, 0, -1, 5]], size=(640, 480))
     assert click_start(None, nan, 5.0, 5.0).reason == "nothing"
     assert click_start(img, nan, 120.0, 230.0).box_xywh_px is not None  # NaN detections ignored, pixels used
+
+
+@pytest.mark.parametrize("w,h", [(20, 60), (30, 114)])
+def test_a_click_on_one_part_starts_on_the_whole_figure(w, h):
+    """A walker as the simulator draws him (a shirt over 47 % of the height, trousers under it):
+    the shirt has the ground's brightness but not its colour (its outline is weak), the trousers
+    are dark.  The click at the figure's centre lies on the trousers, whose box alone (half the
+    figure, IoU ~0.52) has the most support; the part merge adds the shirt that tiles it."""
+    rng = np.random.default_rng(w)
+    img = np.clip(rng.normal(120, 6, (480, 640, 3)), 0, 255).astype(np.uint8)
+    for _ in range(2):
+        x, y = int(rng.integers(100, 500)), int(rng.integers(60, 300))
+        scene = img.copy()
+        split = int(0.47 * h)
+        scene[y:y + split, x:x + w] = (80, 140, 100)  # shirt: grey level ~121, as the ground's 120
+        scene[y + split:y + h, x:x + w] = (40, 40, 50)  # trousers
+        st = click_start(scene, None, x + w / 2, y + h / 2)
+        assert st.box_xywh_px is not None and _contains(st.box_xywh_px, x + w / 2, y + h / 2)
+        b = st.box_xywh_px
+        covered = max(0.0, min(b[0] + b[2], x + w) - max(b[0], x)) * max(0.0, min(b[1] + b[3], y + h) - max(b[1], y))
+        # the whole figure (the trousers' box covers 53 % of it), and not much of the ground
+        assert covered >= 0.9 * w * h and b[2] * b[3] <= 2 * w * h, (st, (x, y, w, h))

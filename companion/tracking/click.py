@@ -21,7 +21,15 @@ a neighbour or the background.  Here:
    from its ground, but alone it prefers high-contrast fragments).  The exponents were chosen on
    half of ``shared/data/sot`` (A: the 1st, 3rd, ... sequence by name) and the synthetic tiny
    targets, and reported on the other half (see the issue-13 closing note).
-3. **Fallback** (no candidate contains the click): a centre-surround search over click-centred
+3. **The whole, not a part** (:func:`merge_parts`): the generator finds an object's parts more
+   often than the object (a walker's trousers are one MSER region and one Canny contour, trousers
+   plus shirt plus head are neither), so the choice is often a part.  The chosen box is merged with
+   a proposal that touches it (with or without the click) when the union scores higher than the
+   box, repeatedly: the union's support is the smaller of the two (a whole is found as often as its
+   less often found part), times its *fill* (the parts' share of the union: 1 for a shirt over
+   trousers); its contrast and centredness are its own (a click at a walker's centre is near the
+   centre of the walker, not of his trousers).  No new threshold: the same score decides.
+4. **Fallback** (no candidate contains the click): a centre-surround search over click-centred
    boxes of 4 px to the frame size (steps of 2^(1/3), aspects 1:2, 1:1, 2:1) scored by the same
    Lab contrast normalised by the ring's colour variance; the best box is the start.
 
@@ -47,6 +55,7 @@ RING = 0.25  # contrast ring width, in box sizes (as the proposals' own objectne
 FALLBACK_MIN_SIDE_PX = 4.0
 FALLBACK_STEP = 2.0 ** (1.0 / 3.0)
 FALLBACK_ASPECTS = (0.5, 1.0, 2.0)  # w / h
+MAX_MERGES = 8  # a bound on the part merges per click (cost; each must raise the score)
 
 
 @dataclass(frozen=True)
@@ -55,7 +64,7 @@ class ClickStart:
     detection it is (-1 when it came from the local search or the fallback)."""
 
     box_xywh_px: np.ndarray | None
-    reason: str  # "detection" | "local" | "fallback" | "nearest" | "outside" | "nothing"
+    reason: str  # "detection" | "local" | "merged" | "fallback" | "nearest" | "outside" | "nothing"
     detection_index: int = -1
 
 
@@ -109,9 +118,9 @@ def _lab_contrast(image_bgr: np.ndarray, boxes: np.ndarray, normalised: bool = F
     return np.where((ai > 0) & (ar > 0), out, 0.0)
 
 
-def local_candidates(image_bgr: np.ndarray, x: float, y: float, generator: ProposalGenerator | None = None) -> np.ndarray:
-    """Native-resolution proposals of click-centred windows that contain the click and are not cut
-    by their window (a box on an inner window edge is part of something larger)."""
+def window_proposals(image_bgr: np.ndarray, x: float, y: float, generator: ProposalGenerator | None = None) -> np.ndarray:
+    """Native-resolution proposals of click-centred windows (with or without the click) that are not
+    cut by their window (a box on an inner window edge is part of something larger)."""
     gen = generator or ProposalGenerator()
     H, W = image_bgr.shape[:2]
     out = []
@@ -119,15 +128,70 @@ def local_candidates(image_bgr: np.ndarray, x: float, y: float, generator: Propo
         x0, y0 = int(max(0, math.floor(x - side / 2))), int(max(0, math.floor(y - side / 2)))
         x1, y1 = int(min(W, math.ceil(x + side / 2))), int(min(H, math.ceil(y + side / 2)))
         b = gen.propose_window(image_bgr, (x0, y0, x1, y1), WINDOW_MAX_SIDE_PX, colour=True).astype(np.float64)
-        if not len(b):
-            continue
-        cut = (((b[:, 0] <= x0 + 1) & (x0 > 0)) | ((b[:, 1] <= y0 + 1) & (y0 > 0))
-               | ((b[:, 0] + b[:, 2] >= x1 - 1) & (x1 < W)) | ((b[:, 1] + b[:, 3] >= y1 - 1) & (y1 < H)))
-        b = b[~cut]
-        out.append(b[_contains(b, x, y)])
+        if len(b):
+            cut = (((b[:, 0] <= x0 + 1) & (x0 > 0)) | ((b[:, 1] <= y0 + 1) & (y0 > 0))
+                   | ((b[:, 0] + b[:, 2] >= x1 - 1) & (x1 < W)) | ((b[:, 1] + b[:, 3] >= y1 - 1) & (y1 < H)))
+            out.append(b[~cut])
         if x0 == 0 and y0 == 0 and x1 == W and y1 == H:
             break  # the window is the whole image: larger ones add nothing
     return np.concatenate(out) if out else np.zeros((0, 4))
+
+
+def local_candidates(image_bgr: np.ndarray, x: float, y: float, generator: ProposalGenerator | None = None) -> np.ndarray:
+    """The window proposals (:func:`window_proposals`) that contain the click."""
+    b = window_proposals(image_bgr, x, y, generator)
+    return b[_contains(b, x, y)]
+
+
+def _support(boxes: np.ndarray, pool: np.ndarray) -> np.ndarray:
+    """Soft count of near-duplicates: sum over the pool of IoU^2 (in blocks: the pool can be large)."""
+    out = np.zeros(len(boxes))
+    for k in range(0, len(boxes), 1024):
+        out[k:k + 1024] = (iou_xywh(boxes[k:k + 1024], pool) ** 2).sum(axis=1)
+    return out
+
+
+def merge_parts(image_bgr: np.ndarray, box: np.ndarray, score: float, support: float, proposals: np.ndarray,
+                x: float, y: float) -> tuple[np.ndarray, int]:
+    """Grow ``box`` by the proposals it touches while the union scores higher (the whole, not a part).
+
+    A union ``u = box | p`` with a proposal ``p`` that touches or overlaps ``box`` (neither inside
+    the other) is scored like any candidate, with two changes: its support is ``min(support(box),
+    support(p))`` -- a whole made of two parts is found as often as the less often found of them
+    (``p``'s support: its near-duplicates among all the window proposals) -- and it is multiplied by
+    the union's *fill* ``(|box| + |p| - |box & p|) / |u|`` (1 when the parts tile the union: a torso
+    and the legs under it; small for two boxes at an angle, whose union is mostly neither).  The
+    union replaces ``box`` when its score is higher; repeated (head, body, legs) until none is.
+    Returns the box and the number of merges."""
+    if not len(proposals):
+        return box, 0
+    parts = np.unique(proposals, axis=0)
+    psup = _support(parts, proposals)
+    pa = parts[:, 2] * parts[:, 3]
+    merges = 0
+    for _ in range(MAX_MERGES):
+        ba = box[2] * box[3]
+        ix = np.clip(np.minimum(box[0] + box[2], parts[:, 0] + parts[:, 2]) - np.maximum(box[0], parts[:, 0]), 0, None)
+        iy = np.clip(np.minimum(box[1] + box[3], parts[:, 1] + parts[:, 3]) - np.maximum(box[1], parts[:, 1]), 0, None)
+        inter = ix * iy
+        # touching: the gap on each axis is at most 1 px
+        gx = np.maximum(box[0], parts[:, 0]) - np.minimum(box[0] + box[2], parts[:, 0] + parts[:, 2])
+        gy = np.maximum(box[1], parts[:, 1]) - np.minimum(box[1] + box[3], parts[:, 1] + parts[:, 3])
+        ok = (gx <= 1.0) & (gy <= 1.0) & (inter < pa - 1e-6) & (inter < ba - 1e-6)
+        if not ok.any():
+            break
+        p = parts[ok]
+        x0, y0 = np.minimum(box[0], p[:, 0]), np.minimum(box[1], p[:, 1])
+        x1, y1 = np.maximum(box[0] + box[2], p[:, 0] + p[:, 2]), np.maximum(box[1] + box[3], p[:, 1] + p[:, 3])
+        u = np.stack([x0, y0, x1 - x0, y1 - y0], axis=1)
+        fill = (ba + pa[ok] - inter[ok]) / (u[:, 2] * u[:, 3])
+        us = np.minimum(support, psup[ok]) * fill * _lab_contrast(image_bgr, u) ** 0.25 * _centredness(u, x, y) ** 2
+        j = int(np.argmax(us))
+        if not us[j] > score:
+            break
+        box, score, support = u[j], float(us[j]), float(min(support, psup[ok][j]))
+        merges += 1
+    return box, merges
 
 
 def fallback_box(image_bgr: np.ndarray, x: float, y: float) -> np.ndarray:
@@ -175,15 +239,20 @@ def click_start(image_bgr: np.ndarray | None, detections, x_px: float, y_px: flo
         c = dets[:, :2] + dets[:, 2:] / 2
         i = int(np.argmin(np.where(ok, np.hypot(c[:, 0] - x, c[:, 1] - y), np.inf)))
         return ClickStart(dets[i].copy(), "nearest", i)
-    local = local_candidates(image_bgr, x, y)
+    props = window_proposals(image_bgr, x, y)
+    local = props[_contains(props, x, y)]
     cand = np.concatenate([dets[inside], local]) if len(inside) else local
     if not len(cand):
         return ClickStart(fallback_box(image_bgr, x, y), "fallback")
-    support = (iou_xywh(cand, cand) ** 2).sum(axis=1)
+    support = _support(cand, cand)
     score = support * _lab_contrast(image_bgr, cand) ** 0.25 * _centredness(cand, x, y) ** 2
     k = int(np.argmax(score))
     if not score[k] > 0:  # every candidate is flat against its ring (or has the click on its border)
         return ClickStart(fallback_box(image_bgr, x, y), "fallback")
+    pool = np.concatenate([props, dets[inside]]) if len(inside) else props
+    box, merges = merge_parts(image_bgr, cand[k].copy(), float(score[k]), float(support[k]), pool, x, y)
+    if merges:
+        return ClickStart(box, "merged")
     if k < len(inside):
         i = int(inside[k])
         return ClickStart(dets[i].copy(), "detection", i)
