@@ -129,8 +129,10 @@ class TargetEstimate:
     measured_box_xywh_px: np.ndarray | None = None  # the detection chosen in the last frame
     frame_seq: int = -1  # the frame of the last association
     since_update_s: float = 0.0  # time since the last association
-    # a hint for the detector, carried here rather than asked of the tracker: the next frame's
-    # proposals should search the whole frame (re-detection: the target is not where it is believed)
+    # hints for the detector on the next frame, carried here rather than asked of the tracker: the
+    # box to mask in its re-feed (None: no target), and whether its proposals should search the
+    # whole frame (re-detection: the target is not where it is believed)
+    mask_box_xywh_px: np.ndarray | None = None
     full_search: bool = False
 
     @property

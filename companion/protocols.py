@@ -46,11 +46,8 @@ class TargetTracker(Protocol):
         ...
 
     def update(self, detections: Detections) -> TargetEstimate:
-        """Associate this frame's detections (EKF update when a box is accepted)."""
-        ...
-
-    def mask_box(self) -> np.ndarray | None:
-        """The box to mask in the next frame's re-feed (None when idle)."""
+        """Associate this frame's detections (EKF update when a box is accepted).  Every estimate
+        carries the detector's hints for the next frame (``mask_box_xywh_px``, ``full_search``)."""
         ...
 
     def release(self) -> None: ...

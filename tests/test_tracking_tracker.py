@@ -234,15 +234,20 @@ def test_layers_learn_nothing_from_a_box_the_learned_layer_does_not_confirm():
     assert np.abs(tr.refiner._tmpl - tmpl).mean() < 0.5 * np.abs(tmpl - tmpl.mean()).mean()
 
 
-def test_the_estimate_asks_for_a_full_search_while_the_target_is_not_seen():
-    """The re-detection hint travels in the estimate: a whole-frame search is asked for while
-    COASTING or LOST (the prediction may be wrong), never while TRACKING or IDLE."""
+def test_the_estimate_carries_the_detectors_hints():
+    """The detector's hints travel in the estimate: the mask box (the chosen box while TRACKING,
+    the prediction else) and a whole-frame search while COASTING or LOST (the prediction may be
+    wrong), never while TRACKING or IDLE."""
     cfg = TrackerConfig(coast_timeout_s=0.5)
     tr = Tracker(cfg, None)
-    assert not tr.predict(0.0, None).full_search  # idle
+    idle = tr.predict(0.0, None)
+    assert not idle.full_search and idle.mask_box_xywh_px is None
     assert not tr.select_box(_target(0), _dets(0.0, 0, [_target(0)])).full_search
     assert not tr.update(_dets(0.1, 1, [_target(1)])).full_search
-    est = tr.update(Detections.empty(0.2, 2, (640, 480)))
+    est = tr.update(_dets(0.15, 2, [_target(2)]))
+    np.testing.assert_array_equal(est.mask_box_xywh_px, _target(2))  # tracking: the chosen box
+    est = tr.update(Detections.empty(0.2, 3, (640, 480)))
     assert est.state == TrackState.COASTING and est.full_search
+    np.testing.assert_array_equal(est.mask_box_xywh_px, tr.mask_box())  # coasting: the prediction
     est = tr.predict(1.0, None)
     assert est.state == TrackState.LOST and est.full_search

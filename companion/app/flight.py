@@ -111,7 +111,7 @@ class FlightApp:
                 log.warning("observer %s.%s failed: %s", type(obs).__name__, name, e)
 
     def tracker_guard(self):
-        """The app lock around a tracker call that may be slow (update, select_*, mask_box) -- or
+        """The app lock around a tracker call that may be slow (update, select_*) -- or
         none when the tracker is safe to ``predict`` concurrently (its own lock, held sub-ms): holding
         the app lock across its pixel work would make the IMU-rate predict skip (``predict_skipped``)."""
         return contextlib.nullcontext() if getattr(self.tracker, "concurrent_predict", False) else self.tracker_lock

@@ -1,8 +1,8 @@
 """The perception stage: newest frame -> detections -> the tracker, in three synchronous steps.
 
 ``capture(frame)`` (the frame is the app's newest; -> the detector's hints for it: the mask box for
-the re-feed, read from the tracker, and the last estimate's ``full_search`` -- a coasting / lost
-target asks for a whole-frame search), ``detect(frame, hints)`` (``perception.process``; errors
+the re-feed and ``full_search`` -- a coasting / lost target asks for a whole-frame search -- both
+carried by the tracker's last estimate), ``detect(frame, hints)`` (``perception.process``; errors
 counted, never raised) and ``deliver(frame, detections)`` (a pending point prompt ->
 ``tracker.select_point``, else ``tracker.update``).  The real-time supervisor runs the three back to back in a worker thread
 (:meth:`PerceptionStage.run_worker`, newest frame only, nothing blocks the control loop); the
@@ -75,13 +75,11 @@ class PerceptionStage:
         app.frame = frame
         app.counters.frames += 1
         app.notify("on_frame", frame)
-        trk = app.tracker
-        if app.perception is None or trk is None or not app.selected:
+        est = app.estimate  # the tracker's last (predict / update / select) result: the state now
+        if app.perception is None or app.tracker is None or not app.selected or est is None:
             return None
-        with app.tracker_guard():
-            mask = trk.mask_box()
-        est = app.estimate
-        return None if mask is None else Hints(mask, bool(est is not None and est.full_search))
+        mask = est.mask_box_xywh_px
+        return None if mask is None else Hints(np.array(mask, float), bool(est.full_search))
 
     def detect(self, frame: Frame, hints: Hints | None) -> Detections | None:
         app = self.app

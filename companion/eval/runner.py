@@ -158,7 +158,7 @@ class CompanionAdapter:
             raise ValueError(f"init must be 'box' or 'click', not {init!r}")
         self.init_mode = init
         self.seq = 0
-        self._full = False  # the last estimate's full_search hint
+        self._mask, self._full = None, False  # the last estimate's hints for the detector
         self.states: list[str] = []
 
     def _process(self, image, t_s, truth, mask, full_search=False):
@@ -174,13 +174,14 @@ class CompanionAdapter:
     def init(self, image, box_xywh, t_s=0.0, truth=None):
         self.tracker.release()
         self.seq = 0
-        self._full = False
+        self._mask, self._full = None, False
         det = self._process(image, t_s, truth if truth is not None else box_xywh, None)
         c = np.asarray(box_xywh, float)
         if self.init_mode == "box":
             est = self.tracker.select_box(c, det, image_bgr=image)
         else:
             est = self.tracker.select_point(det, c[0] + c[2] / 2, c[1] + c[3] / 2, image_bgr=image)
+        self._mask, self._full = est.mask_box_xywh_px, est.full_search
         self.states.append(est.state.value)
         if est.state == TrackState.IDLE:
             return None
@@ -188,9 +189,9 @@ class CompanionAdapter:
 
     def track(self, image, t_s=0.0, truth=None):
         # the last estimate's re-detection hint goes with this frame, as in the app's perception stage
-        det = self._process(image, t_s, truth, self.tracker.mask_box(), self._full)
+        det = self._process(image, t_s, truth, self._mask, self._full)
         est = self.tracker.update(det, image_bgr=image)
-        self._full = est.full_search
+        self._mask, self._full = est.mask_box_xywh_px, est.full_search
         self.states.append(est.state.value)
         if est.state == TrackState.TRACKING and est.measured_box_xywh_px is not None:
             return est.measured_box_xywh_px

@@ -8,7 +8,10 @@ flight log's /companion/tracker_call channel)::
     {"op":"update","frame_seq","t_s","image":bool, "result":{...}}
     {"op":"select_point","frame_seq","t_s","x_px","y_px","image":bool, "result":{...}}
     {"op":"select_box","frame_seq"|null,"box_xywh_px":[x,y,w,h],"image":bool, "result":{...}}
-    {"op":"mask","box_xywh_px":[x,y,w,h]|null}      {"op":"release"}
+    {"op":"release"}
+
+(Recordings before the detector's hints travelled in the estimate also hold
+``{"op":"mask","box_xywh_px":...}`` events: the app asked the tracker for its mask box.)
 
 The app calls its tracker from two threads (predict at IMU rate, update / select from the
 perception worker), and the tracker's update does its pixel work with its state lock released, so
@@ -99,11 +102,6 @@ class RecordingTracker:
         if not self._hooked:
             self._on_call("update", est, detections=detections, img=image_bgr is not None)
         return est
-
-    def mask_box(self) -> np.ndarray | None:
-        m = self.inner.mask_box()
-        self._rec({"op": "mask", "box_xywh_px": None if m is None else json_safe(np.asarray(m, float))})
-        return m
 
     def release(self) -> None:
         self.inner.release()

@@ -116,8 +116,14 @@ class Tracker(Choice, PixelPhase):
             t_s=t, state=self.state, box_xywh_px=self.ekf.box, velocity_pxps=self.ekf.velocity,
             score=float(self._score),
             measured_box_xywh_px=None if self._measured is None else self._measured.copy(),
-            frame_seq=self._frame_seq, since_update_s=since,
+            frame_seq=self._frame_seq, since_update_s=since, mask_box_xywh_px=self._mask(),
             full_search=self.state in (TrackState.COASTING, TrackState.LOST))
+
+    def _mask(self) -> np.ndarray | None:
+        """The re-feed's mask box: the last chosen box while TRACKING, else the prediction."""
+        if self.state == TrackState.IDLE or not self.ekf.initialised:
+            return None
+        return self.ekf.box if self.state != TrackState.TRACKING or self._last_box is None else self._last_box.copy()
 
     def _start(self, box: np.ndarray, t_s: float, feature, frame_seq: int) -> TargetEstimate:
         self.ekf.init(box)
@@ -257,10 +263,9 @@ class Tracker(Choice, PixelPhase):
             return est
 
     def mask_box(self) -> np.ndarray | None:
+        """The mask box of the estimate the state gives now (tools; the app reads the estimate's)."""
         with self._lock:
-            if self.state == TrackState.IDLE or not self.ekf.initialised:
-                return None
-            return self.ekf.box if self.state != TrackState.TRACKING or self._last_box is None else self._last_box.copy()
+            return self._mask()
 
     def release(self) -> None:
         with self._lock:
