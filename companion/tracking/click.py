@@ -155,13 +155,15 @@ def merge_parts(image_bgr: np.ndarray, box: np.ndarray, score: float, support: f
                 x: float, y: float) -> tuple[np.ndarray, int]:
     """Grow ``box`` by the proposals it touches while the union scores higher (the whole, not a part).
 
-    A union ``u = box | p`` with a proposal ``p`` that touches or overlaps ``box`` (neither inside
-    the other) is scored like any candidate, with two changes: its support is ``min(support(box),
-    support(p))`` -- a whole made of two parts is found as often as the less often found of them
-    (``p``'s support: its near-duplicates among all the window proposals) -- and it is multiplied by
-    the union's *fill* ``(|box| + |p| - |box & p|) / |u|`` (1 when the parts tile the union: a torso
-    and the legs under it; small for two boxes at an angle, whose union is mostly neither).  The
-    union replaces ``box`` when its score is higher; repeated (head, body, legs) until none is.
+    A union ``u = box | p`` with a proposal ``p`` that touches or overlaps ``box``, is not inside it
+    and reaches more than a pixel beyond it (pixel quantisation, as the touch test: a union a pixel
+    larger is the same box) is scored like any candidate, with two changes: its support is
+    ``min(support(box), support(p))`` -- a whole made of two parts is found as often as the less
+    often found of them (``p``'s support: its near-duplicates among all the window proposals) -- and
+    it is multiplied by the union's *fill* ``(|box| + |p| - |box & p|) / |u|`` (1 when the parts
+    tile the union: a torso and the legs under it; small for two boxes at an angle, whose union is
+    mostly neither).  The union replaces ``box`` when its score is higher; repeated (head, body,
+    legs) until none is.
     Returns the box and the number of merges."""
     if not len(proposals):
         return box, 0
@@ -177,7 +179,10 @@ def merge_parts(image_bgr: np.ndarray, box: np.ndarray, score: float, support: f
         # touching: the gap on each axis is at most 1 px
         gx = np.maximum(box[0], parts[:, 0]) - np.minimum(box[0] + box[2], parts[:, 0] + parts[:, 2])
         gy = np.maximum(box[1], parts[:, 1]) - np.minimum(box[1] + box[3], parts[:, 1] + parts[:, 3])
-        ok = (gx <= 1.0) & (gy <= 1.0) & (inter < pa - 1e-6) & (inter < ba - 1e-6)
+        # ... and reaches more than a pixel beyond the box
+        adds = ((parts[:, 0] < box[0] - 1.0) | (parts[:, 1] < box[1] - 1.0)
+                | (parts[:, 0] + parts[:, 2] > box[0] + box[2] + 1.0) | (parts[:, 1] + parts[:, 3] > box[1] + box[3] + 1.0))
+        ok = (gx <= 1.0) & (gy <= 1.0) & adds & (inter < ba - 1e-6)
         if not ok.any():
             break
         p = parts[ok]
