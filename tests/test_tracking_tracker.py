@@ -251,3 +251,51 @@ def test_the_estimate_carries_the_detectors_hints():
     np.testing.assert_array_equal(est.mask_box_xywh_px, tr.mask_box())  # coasting: the prediction
     est = tr.predict(1.0, None)
     assert est.state == TrackState.LOST and est.full_search
+
+
+class _ScriptedFilter:
+    """The learned-online layer's interface: its peak where the test says (the box the prior's size,
+    as the real layer's), at the test's peak-to-sidelobe ratio."""
+
+    ready = True
+
+    def __init__(self):
+        self.at, self.psr = None, 50.0
+
+    def reset(self):
+        pass
+
+    def start(self, image, box):
+        self.at = np.asarray(box, float)[:2] + np.asarray(box, float)[2:] / 2
+
+    def learn(self, box):
+        pass
+
+    def locate(self, image, prior):
+        from companion.tracking.learned import DcfResult
+
+        p = np.asarray(prior, float)
+        box = np.array([self.at[0] - p[2] / 2, self.at[1] - p[3] / 2, p[2], p[3]])
+        return DcfResult(box=box, peak=1.0, psr=self.psr, response=np.zeros((2, 2)), centre_xy=(0.0, 0.0), cell_px=8.0)
+
+
+def test_a_weak_filter_peak_moves_the_box_little_a_sharp_one_halfway():
+    """The learned layer's pull on the box it confirms grows with its confidence, 1 - psr_min / psr:
+    just above the PSR where it goes blind its peak barely moves the chosen proposal (it learns
+    from that box: a weak peak pulling halfway drifts with its own pull), a sharp peak pulls it
+    halfway (weight ~1)."""
+    from companion.tracking.choice import dcf_confidence
+
+    assert dcf_confidence(5.0, 10.0) == 0.0 and dcf_confidence(np.nan, 10.0) == 0.0
+    assert dcf_confidence(20.0, 10.0) == 0.5 and dcf_confidence(7.0, 0.0) == 1.0
+    img = np.zeros((480, 640, 3), np.uint8)
+    shifts = {}
+    for psr in (11.0, 1000.0):
+        dcf = _ScriptedFilter()
+        tr = Tracker(TrackerConfig(lambda_dcf=3.0, dcf_psr_min=10.0), None, refiner=None, learned=dcf)
+        tr.select_box(np.array([200.0, 200.0, 40.0, 60.0]), _dets(0.0, 0, [[200, 200, 40, 60]]), image_bgr=img)
+        dcf.psr, dcf.at = psr, np.array([232.0, 230.0])  # 12 px right of the proposal's centre
+        est = tr.update(_dets(0.1, 1, [[200, 200, 40, 60]]), image_bgr=img)
+        assert est.state == TrackState.TRACKING
+        shifts[psr] = est.measured_box_xywh_px[0] - 200.0
+    assert 0 < shifts[11.0] < 1.2 and abs(shifts[1000.0] - 6.0) < 0.1, shifts

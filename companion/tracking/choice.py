@@ -16,6 +16,16 @@ from companion.messages import TrackState
 from companion.tracking.scoring import iou_one_to_many
 
 
+def dcf_confidence(psr: float, psr_min: float) -> float:
+    """The learned layer's weight in [0, 1) from its peak-to-sidelobe ratio: ``1 - psr_min / psr``,
+    0 where the filter is blind (``psr <= psr_min``) and 1 for a sharp peak (``psr_min = 0``: 1)."""
+    if not psr_min > 0:
+        return 1.0
+    if not (np.isfinite(psr) and psr > psr_min):
+        return 0.0
+    return float(1.0 - psr_min / psr)
+
+
 class Choice:
     def _choose(self, boxes, s, terms, tmpl_box, tmpl_conf, use_tmpl):
         """The paper's choice (+ the template layer): the best box scoring the state's threshold."""
@@ -58,13 +68,24 @@ class Choice:
         """With the learned layer: its filter *sees* the target when its peak-to-sidelobe ratio is
         at least ``dcf_psr_min``; then it scores the boxes (``lambda_dcf * IOU(b_dcf, b)``) and the
         paper's choice runs on those scores.  The frame is *confirmed* (TRACKING) only when the filter
-        sees the target and the chosen box agrees with its peak (IOU >= ``template_fuse_min_iou``:
-        the box is then centred between them), or when the filter sees it and no box was chosen
-        (the filter carries it).  A chosen box the filter does not confirm still moves the estimate
-        but is reported as COASTING; a confident filter that disagrees with the chosen box leads.
+        sees the target and the chosen box agrees with its peak (IOU >= ``template_fuse_min_iou``),
+        or when the filter sees it and no box was chosen (the filter carries it).  An agreeing box
+        is moved towards the peak by the filter's confidence ``w = 1 - dcf_psr_min / psr``
+        (:func:`dcf_confidence`: 0 where it goes blind, ~1 for a sharp peak): its centre becomes
+        ``(c_box + w c_dcf) / (1 + w)``, halfway for a sharp peak, barely moved by a weak one.  A
+        chosen box the filter does not confirm still moves the estimate but is reported as
+        COASTING; a confident filter that disagrees with the chosen box leads.
+
+        Why the weight: the filter learns from the box it placed, so a peak just above
+        ``dcf_psr_min`` that pulls the box halfway, as a sharp one does, drifts with its own pull
+        (person9@147: PSR 11-13, the box slid 20 px a frame down off the walker and the template
+        layer, restarted on the fused box, followed it; the tracker 0.07, learned layer off 0.76).
+        The vote keeps its full weight: weighting it too (tried) lost the box start's P@20 and
+        the click start's AUC.
         Returns (box, best, from_proposal, confirmed)."""
         cfg = self.cfg
         seen = res.psr >= cfg.dcf_psr_min
+        w = dcf_confidence(res.psr, cfg.dcf_psr_min)
         iou_d = iou_one_to_many(res.box, boxes)
         if seen and len(boxes):
             terms["dcf"] = cfg.lambda_dcf * iou_d
@@ -73,7 +94,7 @@ class Choice:
         if not seen:  # a blind filter does not contradict a confident learned template
             return chosen, best, from_proposal, chosen is not None and self._learned_template_leads(use_tmpl, tmpl_box, tmpl_conf)
         if chosen is not None and iou_one_to_many(res.box, np.asarray(chosen, float)[None])[0] >= cfg.template_fuse_min_iou:
-            c = 0.5 * (chosen[:2] + chosen[2:] / 2 + res.box[:2] + res.box[2:] / 2)
+            c = (chosen[:2] + chosen[2:] / 2 + w * (res.box[:2] + res.box[2:] / 2)) / (1.0 + w)
             return np.array([c[0] - chosen[2] / 2, c[1] - chosen[3] / 2, chosen[2], chosen[3]]), best, from_proposal, True
         if chosen is not None and self._learned_template_leads(use_tmpl, tmpl_box, tmpl_conf):
             # the filter sees the target elsewhere than a confident learned template: the template
