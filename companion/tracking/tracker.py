@@ -104,7 +104,6 @@ class Tracker(Choice, PixelPhase):
         self._disp = np.zeros(2)  # cumulative predicted (x, y) motion of the box, px
         self._hist: collections.deque = collections.deque(maxlen=1024)  # (t_s, _disp) after each predict
         self._unsupported = False  # template-led: the last frame chose no proposal (Choice._choose)
-        self._candidate: np.ndarray | None = None  # learned layer: a re-detection the filter checks next frame
 
     def _estimate(self, t_s: float | None = None) -> TargetEstimate:
         t = float(t_s if t_s is not None else (self._t if self._t is not None else 0.0))
@@ -313,15 +312,11 @@ class Tracker(Choice, PixelPhase):
             prior[:2] -= self._motion_since(t)
         else:
             prior = self._last_box.copy()
-        # the learned layer looks where the filter predicts the target (the prior's size), or where
-        # a re-detection was proposed (it confirms or not)
-        if self._candidate is not None:
-            dcf_prior = self._candidate.copy()
-        else:
-            dcf_prior = prior.copy()
-            p = self.ekf.box
-            ahead = max(0.0, t - self._t) if self._t is not None else 0.0  # no predict since (video)
-            dcf_prior[:2] = p[:2] - self._motion_since(t) + self.ekf.velocity * ahead + p[2:] / 2 - prior[2:] / 2
+        # the learned layer looks where the filter predicts the target, at the prior's size
+        dcf_prior = prior.copy()
+        p = self.ekf.box
+        ahead = max(0.0, t - self._t) if self._t is not None else 0.0  # no predict since (video)
+        dcf_prior[:2] = p[:2] - self._motion_since(t) + self.ekf.velocity * ahead + p[2:] / 2 - prior[2:] / 2
         return PixelSnapshot(self._gen, use_tmpl, use_dcf, prior, dcf_prior)
 
     def _follow(self, chosen: np.ndarray, lag: np.ndarray) -> None:
