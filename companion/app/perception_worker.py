@@ -87,9 +87,8 @@ class PerceptionStage:
             return None
         pixels = self._prepare(frame) if hints is not None else None
         try:
-            if hints is None:
-                return app.perception.process(frame)
-            return app.perception.process(frame, hints.mask_box_xywh_px, full_search=hints.full_search)
+            mask, full = (None, False) if hints is None else hints
+            return app.perception.process(frame, mask, full_search=full)
         except Exception as e:
             app.counters.perception_errors += 1
             if app.counters.perception_errors <= 3:

@@ -137,12 +137,6 @@ def window_proposals(image_bgr: np.ndarray, x: float, y: float, generator: Propo
     return np.concatenate(out) if out else np.zeros((0, 4))
 
 
-def local_candidates(image_bgr: np.ndarray, x: float, y: float, generator: ProposalGenerator | None = None) -> np.ndarray:
-    """The window proposals (:func:`window_proposals`) that contain the click."""
-    b = window_proposals(image_bgr, x, y, generator)
-    return b[_contains(b, x, y)]
-
-
 def _support(boxes: np.ndarray, pool: np.ndarray) -> np.ndarray:
     """Soft count of near-duplicates: sum over the pool of IoU^2 (in blocks: the pool can be large)."""
     out = np.zeros(len(boxes))
@@ -236,7 +230,7 @@ def click_start(image_bgr: np.ndarray | None, detections, x_px: float, y_px: flo
     if image_bgr is None:
         if len(inside):
             cand = dets[inside]
-            score = (iou_xywh(cand, cand) ** 2).sum(axis=1) * _centredness(cand, x, y) ** 2
+            score = _support(cand, cand) * _centredness(cand, x, y) ** 2
             i = int(inside[int(np.argmax(score))])
             return ClickStart(dets[i].copy(), "detection", i)
         if not ok.any():
