@@ -90,3 +90,23 @@ def test_bad_arguments_exit_2(tmp_path, capsys, argv, why):
     assert main(["campaign", "--out", str(tmp_path / "x"), *argv]) == 2
     assert why in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_default_jobs_is_the_cores_at_most_the_flights(monkeypatch):
+    import companion.commands.campaign as cc
+
+    monkeypatch.setattr(cc.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    assert cc.default_jobs(60) == 2 and cc.default_jobs(1) == 1
+    monkeypatch.setattr(cc.os, "sched_getaffinity", lambda pid: set(range(16)), raising=False)
+    assert cc.default_jobs(60) == 16 and cc.default_jobs(4) == 4
+    assert cc.default_jobs(60, "realtime") == 1  # a real-time flight depends on the CPU it gets
+    assert cc.default_jobs(60, "lockstep", "measured") == 1  # so does a measured-latency one
+    monkeypatch.delattr(cc.os, "sched_getaffinity", raising=False)
+    monkeypatch.setattr(cc.os, "cpu_count", lambda: None)
+    assert cc.default_jobs(60) == 1
+    import argparse
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    cc.register(sub)
+    args = sub.choices["campaign"].parse_args(["--out", "x"])
+    assert args.jobs is None  # resolved by run() from the flights and the cores

@@ -1,7 +1,7 @@
 """`companion campaign`: fly every scenario x seed and add them up.
 
-Each flight is :func:`companion.sim.drivers.fly.fly` in a worker process (``--jobs N`` of them),
-into DIR/SCENARIO-seedN/ (its report.json, flight.png, logs, and flight.log: what it printed).
+Each flight is :func:`companion.sim.drivers.fly.fly` in a worker process (``--jobs N`` of them;
+default :func:`default_jobs`: one per core for lockstep flights, 1 for real-time ones), into DIR/SCENARIO-seedN/ (its report.json, flight.png, logs, and flight.log: what it printed).
 DIR/campaign.json (``{"runs": [...], "summary": {...}}``, :mod:`companion.sim.campaign`) is
 rewritten after every flight, so a stopped campaign keeps what it flew; at the end DIR/summary.md
 (the table, printed too) and DIR/plot-SCENARIO.png.  Exit 0 when every flight ran (whatever it
@@ -11,6 +11,7 @@ measured), 1 when one raised, 2 on bad arguments.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 DEFAULT_SCENARIOS = "park-run,distractors,occlusion,light,orbit,corridor"
@@ -26,7 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--perception", choices=("pipeline", "oracle"), default="pipeline")
     p.add_argument("--profile", default=None, help="indoor | outdoor | FILE (default: each scenario's own)")
-    p.add_argument("--jobs", type=int, default=1, help="flights at once, one worker process each (default 1)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="flights at once, one worker process each (default: lockstep, this host's cores, at "
+                        "most one per flight; realtime or --latency measured: 1, such a flight depends on the CPU it gets)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--duration", type=float, default=20.0, help="seconds of flight after OFFBOARD (default 20)")
     p.add_argument("--latency", choices=("model", "measured"), default="model", help="lockstep's latency model")
@@ -121,8 +124,23 @@ def _command_line(args) -> str:
     return " ".join(parts)
 
 
+def default_jobs(n_flights: int, clock: str = "lockstep", latency: str = "model") -> int:
+    """``--jobs`` left out.  Lockstep: one worker per core this process may run on, at most one per
+    flight -- a lockstep flight is the same flight whatever runs beside it (simulated time: the
+    same report, truth and PX4 logs at --jobs 1 and 2), and one flight alone leaves part of the
+    host idle (its detection chain is serial from frame to frame).  Real time, or lockstep with
+    ``--latency measured``: 1 -- such a flight depends on the CPU it gets."""
+    if clock != "lockstep" or latency != "model":
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, int(n_flights)))
+
+
 def _check(args) -> str | None:
-    if args.jobs < 1:
+    if args.jobs is not None and args.jobs < 1:
         return "--jobs must be >= 1"
     if args.duration <= 0:
         return "--duration must be > 0"
@@ -167,6 +185,8 @@ def run(args: argparse.Namespace) -> int:
              "perception": args.perception, "out_dir": str(out / flight_dir_name(sc, sd)),
              "duration_s": args.duration, "video": args.video, "width": args.width, "height": args.height,
              "latency": args.latency, "overrides": overrides} for sc in scenarios for sd in seeds]
+    if args.jobs is None:
+        args.jobs = default_jobs(len(jobs), args.clock, args.latency)
     order = {(j["scenario"], j["seed"]): i for i, j in enumerate(jobs)}
     runs: list[dict] = []
     wall0 = time.perf_counter()
