@@ -46,6 +46,27 @@ class Frame:
 
 
 @dataclass(frozen=True, slots=True)
+class PointPrompt:
+    """Start on the object under a point (the paper's click), in pixels of the full camera frame."""
+
+    x_px: float
+    y_px: float
+
+
+@dataclass(frozen=True, slots=True)
+class BoxPrompt:
+    """Start on a given box, in pixels of the full camera frame (a tuple from the operator's
+    inbox; any four numbers, e.g. a dataset's float array, are taken as given)."""
+
+    box_xywh_px: tuple[float, float, float, float]
+
+
+# What ``TargetTracker.start`` is told to follow (the operator's inbox also carries ``Release``,
+# companion/io/prompt.py, which is not a start).
+TrackerPrompt = PointPrompt | BoxPrompt
+
+
+@dataclass(frozen=True, slots=True)
 class ImuSample:
     """Newest attitude + body rates (+ specific force when the link has it)."""
 

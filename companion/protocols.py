@@ -11,7 +11,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from companion.messages import AttitudeThrust, Detections, Frame, ImuSample, TargetEstimate
+from companion.messages import AttitudeThrust, Detections, Frame, ImuSample, TargetEstimate, TrackerPrompt
 
 
 @runtime_checkable
@@ -33,19 +33,28 @@ class Perception(Protocol):
 
 @runtime_checkable
 class TargetTracker(Protocol):
-    """The multi-layered single-target tracker (method.md section 2)."""
+    """The multi-layered single-target tracker (method.md section 2).
 
-    def select_point(self, detections: Detections, x_px: float, y_px: float) -> TargetEstimate:
-        """Start tracking the box nearest to the clicked point (state IDLE if none)."""
+    One face, pytracking-style, the image always explicit: ``start`` on a frame, ``predict`` at IMU
+    rate, ``update`` on each later frame, ``release``.  ``image_bgr`` is the frame's HxWx3 uint8 image
+    (``Frame.image_bgr``; None where the caller has no pixels, e.g. a recording without images: the
+    pixel layers then sit the frame out); ``detections`` are the same frame's (their ``t_s`` /
+    ``frame_seq`` are the frame's time and number).  The image, not the Frame, so that no ground
+    truth (``Frame.truth_box_xywh_px``) can reach the tracker.
+    """
+
+    def start(self, image_bgr: np.ndarray | None, detections: Detections | None,
+              prompt: TrackerPrompt) -> TargetEstimate:
+        """Start on a new target: ``PointPrompt`` -- the object under the point (IDLE if the point
+        is outside or nothing is found there; needs the detections); ``BoxPrompt`` -- the given box
+        (IDLE if it is not a finite box with area), its appearance from the overlapping detection."""
         ...
-
-    def select_box(self, box_xywh_px: np.ndarray, detections: Detections | None = None) -> TargetEstimate: ...
 
     def predict(self, t_s: float, gyro_frd_radps: np.ndarray | None) -> TargetEstimate:
         """EKF prediction to ``t_s`` (at IMU rate), gyro-compensated when rates are given."""
         ...
 
-    def update(self, detections: Detections) -> TargetEstimate:
+    def update(self, image_bgr: np.ndarray | None, detections: Detections) -> TargetEstimate:
         """Associate this frame's detections (EKF update when a box is accepted).  Every estimate
         carries the detector's hints for the next frame (``mask_box_xywh_px``, ``full_search``)."""
         ...

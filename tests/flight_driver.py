@@ -20,7 +20,7 @@ import numpy as np
 
 from companion.config import load_profile
 from companion.frames import PinholeCamera
-from companion.messages import AttitudeThrust, Frame, ImuSample
+from companion.messages import AttitudeThrust, Frame, ImuSample, PointPrompt
 from companion.operator.recorder import Recorder
 from companion.operator.tap import RecordingTracker
 from companion.perception import build_perception
@@ -86,9 +86,9 @@ def main() -> int:
         if seq == 5:  # the operator clicks the target's centre
             x, y = truth[0] + truth[2] / 2, truth[1] + truth[3] / 2
             rec.on_prompt({"kind": "point", "x": x, "y": y}, t)
-            est = tracker.select_point(dets, x, y, image_bgr=img)
+            est = tracker.start(img, dets, PointPrompt(x, y))
         else:
-            est = tracker.update(dets, image_bgr=img)
+            est = tracker.update(img, dets)
         rec.on_estimate(est)
         rec.on_command(AttitudeThrust(t_s=t, q_frd_to_ned=np.array([1.0, 0, 0, 0]), thrust_01=0.5, source="hover"),
                        time.monotonic())

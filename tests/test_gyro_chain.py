@@ -21,7 +21,7 @@ sys.path.insert(0, str(REPO))
 
 from companion.config import load_profile  # noqa: E402
 from companion.frames import PinholeCamera, quat_from_euler_zyx, quat_to_rot  # noqa: E402
-from companion.messages import Detections, TrackState  # noqa: E402
+from companion.messages import BoxPrompt, Detections, TrackState  # noqa: E402
 from companion.tracking.tracker import Tracker  # noqa: E402
 from tools import diag_gyro_chain as diag  # noqa: E402
 
@@ -88,7 +88,7 @@ def test_late_frames_during_a_nose_down_pitch_do_not_teach_the_ekf_a_downward_ve
 
     trk = Tracker(profile.tracker, cam)
     t0 = -0.5
-    trk.select_box(_true_box(cam, pitch(t0)), _dets(t0, _true_box(cam, pitch(t0)), cam))
+    trk.start(None, _dets(t0, _true_box(cam, pitch(t0)), cam), BoxPrompt(_true_box(cam, pitch(t0))))
     frames = [t0 + k / 30.0 for k in range(1, 40)]
     tau, v_max = t0, 0.0
     while tau < 0.9:
@@ -97,7 +97,7 @@ def test_late_frames_during_a_nose_down_pitch_do_not_teach_the_ekf_a_downward_ve
         while frames and frames[0] + latency_s <= tau + 1e-9:
             tf = frames.pop(0)
             box = _true_box(cam, pitch(tf))
-            est = trk.update(_dets(tf, box, cam))
+            est = trk.update(None, _dets(tf, box, cam))
             assert est.state == TrackState.TRACKING
             v_max = max(v_max, abs(float(trk.ekf.velocity[1])))
     v_after = trk.ekf.velocity[1]
@@ -117,7 +117,7 @@ def test_prediction_at_association_is_the_frames_time(profile):
     cam = PinholeCamera.from_config(profile.camera)
     trk = Tracker(profile.tracker, cam)
     b0 = _true_box(cam, 0.0)
-    trk.select_box(b0, _dets(0.0, b0, cam))
+    trk.start(None, _dets(0.0, b0, cam), BoxPrompt(b0))
     for k in range(1, 31):  # pitch nose-down 0.3 s at -0.5 rad/s
         trk.predict(k * 0.01, np.array([0.0, -0.5, 0.0]))
     moved = trk._motion_since(0.15)

@@ -261,3 +261,51 @@ def test_lossless_recording_of_the_embedded_detector_replays_exactly(tmp_path):
     for r in res["rows"]:
         assert r["replay_state"] == r["live_state"]
         np.testing.assert_allclose(r["replay_box"], r["live_box"], atol=1e-6)
+
+
+def test_the_tap_records_a_tracker_without_a_call_hook_under_the_recorded_names():
+    """start(image, detections, prompt) is recorded as select_point / select_box (the names every
+    recording has used, so old and new replay alike), update(image, detections) as update."""
+    from companion.messages import BoxPrompt, Detections, PointPrompt, TargetEstimate, TrackState
+    from companion.operator.tap import RecordingTracker
+
+    est = TargetEstimate(t_s=0.0, state=TrackState.IDLE, box_xywh_px=np.full(4, np.nan), velocity_pxps=np.zeros(2))
+
+    class Plain:  # a TargetTracker without call_hook: recorded after each call returns
+        def __init__(self):
+            self.calls = []
+
+        def start(self, image_bgr, detections, prompt):
+            self.calls.append(("start", image_bgr is not None, prompt))
+            return est
+
+        def predict(self, t_s, gyro_frd_radps):
+            return est
+
+        def update(self, image_bgr, detections):
+            self.calls.append(("update", image_bgr is not None))
+            return est
+
+        def release(self):
+            pass
+
+    class Rec:
+        def __init__(self):
+            self.events = []
+
+        def on_tracker_call(self, ev):
+            self.events.append(ev)
+
+    inner, rec = Plain(), Rec()
+    trk = RecordingTracker(inner, rec)
+    d = Detections.empty(0.5, 7, (64, 48))
+    img = np.zeros((48, 64, 3), np.uint8)
+    trk.start(img, d, PointPrompt(3.0, 4.0))
+    trk.update(None, d)
+    trk.start(None, None, BoxPrompt((1.0, 2.0, 3.0, 4.0)))
+    assert inner.calls == [("start", True, PointPrompt(3.0, 4.0)), ("update", False),
+                           ("start", False, BoxPrompt((1.0, 2.0, 3.0, 4.0)))]
+    ops = [(e["op"], e.get("image")) for e in rec.events]
+    assert ops == [("select_point", True), ("update", False), ("select_box", False)]
+    assert (rec.events[0]["x_px"], rec.events[0]["y_px"], rec.events[0]["frame_seq"]) == (3.0, 4.0, 7)
+    assert rec.events[2]["box_xywh_px"] == [1.0, 2.0, 3.0, 4.0] and rec.events[2]["frame_seq"] is None

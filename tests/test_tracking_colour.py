@@ -4,7 +4,7 @@ tracker reporting a look-alike of other colours as COASTING (an unconfirmed box)
 import numpy as np
 
 from companion.config import TrackerConfig
-from companion.messages import Detections, TrackState
+from companion.messages import BoxPrompt, Detections, TrackState
 from companion.tracking import Tracker
 from companion.tracking.colour import ColourIdentity, colour_hist, similarity
 
@@ -56,11 +56,11 @@ def test_level_is_relative_to_the_tracked_frames():
 def _run(swap_colour, cfg):
     tr = Tracker(cfg, None, refiner=None, learned=None)
     box = lambda k: np.array([100.0 + 4 * k, 150.0, 40.0, 60.0])  # noqa: E731
-    tr.select_box(box(0), _dets(0, [box(0)]), image_bgr=_img(box(0)))
+    tr.start(_img(box(0)), _dets(0, [box(0)]), BoxPrompt(box(0)))
     states = []
     for k in range(1, 16):  # from frame 8 another object (swap_colour) stands where the target was
         colour = RED if k < 8 else swap_colour
-        states.append(tr.update(_dets(k, [box(k)]), image_bgr=_img(box(k), colour)).state)
+        states.append(tr.update(_img(box(k), colour), _dets(k, [box(k)])).state)
     return states
 
 
@@ -79,9 +79,9 @@ def test_a_look_alike_of_other_colours_is_coasting_not_tracking():
 def test_no_image_no_colour_veto():
     tr = Tracker(TrackerConfig(colour_ratio_min=0.9), None, refiner=None, learned=None)
     b = np.array([100.0, 150.0, 40.0, 60.0])
-    tr.select_box(b, _dets(0, [b]))
+    tr.start(None, _dets(0, [b]), BoxPrompt(b))
     assert tr.colour is not None and tr.colour.model is None
-    assert tr.update(_dets(1, [b + [4, 0, 0, 0]])).state == TrackState.TRACKING
+    assert tr.update(None, _dets(1, [b + [4, 0, 0, 0]])).state == TrackState.TRACKING
 
 
 def test_the_estimate_does_not_follow_a_box_of_other_colours():
@@ -91,16 +91,16 @@ def test_the_estimate_does_not_follow_a_box_of_other_colours():
     it reappears."""
     tr = Tracker(TrackerConfig(colour_ratio_min=0.6, reacquire_score_min=0.5), None, refiner=None, learned=None)
     target = lambda k: np.array([100.0 + 4 * k, 150.0, 40.0, 60.0])  # noqa: E731
-    tr.select_box(target(0), _dets(0, [target(0)]), image_bgr=_img(target(0)))
+    tr.start(_img(target(0)), _dets(0, [target(0)]), BoxPrompt(target(0)))
     for k in range(1, 8):
-        assert tr.update(_dets(k, [target(k)]), image_bgr=_img(target(k))).state == TrackState.TRACKING
+        assert tr.update(_img(target(k)), _dets(k, [target(k)])).state == TrackState.TRACKING
     for k in range(8, 14):  # the occluder: proposals overlapping the last box, growing and moving left
         occ = np.array([100.0 + 4 * 7 - 6 * (k - 7), 145.0, 40.0 + 6 * (k - 7), 70.0])
-        est = tr.update(_dets(k, [occ]), image_bgr=_img(occ, BLUE))
+        est = tr.update(_img(occ, BLUE), _dets(k, [occ]))
         assert est.state != TrackState.TRACKING
     # the estimate went on to the right with the target, not left with the occluder
     assert est.box_xywh_px[0] > target(7)[0], est.box_xywh_px
-    est = tr.update(_dets(14, [target(14)]), image_bgr=_img(target(14)))
+    est = tr.update(_img(target(14)), _dets(14, [target(14)]))
     assert est.state == TrackState.TRACKING
     assert abs(est.box_xywh_px[0] - target(14)[0]) < 8.0
 

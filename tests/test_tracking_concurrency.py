@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from companion.config import TrackerConfig
-from companion.messages import Detections, TrackState
+from companion.messages import Detections, PointPrompt, TrackState
 from companion.tracking import Tracker
 from companion.tracking.template import NccTemplate
 
@@ -56,15 +56,14 @@ def test_predict_runs_while_a_slow_template_update_is_in_progress():
     layer = SlowNcc(cfg, release)
     tr = Tracker(cfg, None, refiner=layer)
     box = np.array([[100, 100, 20, 30]], np.float32)
-    tr.select_point(Detections(0.0, 0, (320, 240), box, np.ones(1, np.float32)), 110, 115, image_bgr=_image(100, 100))
+    tr.start(_image(100, 100), Detections(0.0, 0, (320, 240), box, np.ones(1, np.float32)), PointPrompt(110, 115))
     assert layer.ready and tr.state == TrackState.TRACKING
 
     moved = np.array([[104, 100, 20, 30]], np.float32)
     result = {}
 
     def worker():
-        result["est"] = tr.update(Detections(0.1, 1, (320, 240), moved, np.ones(1, np.float32)),
-                                  image_bgr=_image(104, 100))
+        result["est"] = tr.update(_image(104, 100), Detections(0.1, 1, (320, 240), moved, np.ones(1, np.float32)))
 
     th = threading.Thread(target=worker)
     th.start()
@@ -95,10 +94,9 @@ def test_release_during_the_pixel_work_drops_the_commit():
     layer = SlowNcc(cfg, release)
     tr = Tracker(cfg, None, refiner=layer)
     box = np.array([[100, 100, 20, 30]], np.float32)
-    tr.select_point(Detections(0.0, 0, (320, 240), box, np.ones(1, np.float32)), 110, 115, image_bgr=_image(100, 100))
+    tr.start(_image(100, 100), Detections(0.0, 0, (320, 240), box, np.ones(1, np.float32)), PointPrompt(110, 115))
     out = {}
-    th = threading.Thread(target=lambda: out.setdefault("est", tr.update(
-        Detections(0.1, 1, (320, 240), box, np.ones(1, np.float32)), image_bgr=_image(100, 100))))
+    th = threading.Thread(target=lambda: out.setdefault("est", tr.update(_image(100, 100), Detections(0.1, 1, (320, 240), box, np.ones(1, np.float32)))))
     th.start()
     assert layer.started.wait(5.0)
     tr.release()  # the operator lets go while the frame is being processed

@@ -12,7 +12,7 @@ import pytest
 
 from companion.config import load_profile
 from companion.frames import PinholeCamera
-from companion.messages import Frame
+from companion.messages import BoxPrompt, Frame
 from companion.perception import build_perception
 from companion.tracking import Tracker
 
@@ -39,7 +39,7 @@ def frames():
 
 def _run(cfg, cam, imgs, dets, box, pool):
     trk = Tracker(cfg, cam)
-    trk.select_box(box, dets[0], image_bgr=imgs[0])
+    trk.start(imgs[0], dets[0], BoxPrompt(box))
     out = []
     for i in range(1, len(imgs)):
         t = i / 30.0
@@ -49,7 +49,7 @@ def _run(cfg, cam, imgs, dets, box, pool):
         trk.predict(t + 0.01, np.array([0.0, 0.02, 0.05]))  # IMU-rate predicts between: the prior moves
         if i == SKIPPED:
             continue
-        est = trk.update(dets[i], image_bgr=imgs[i])
+        est = trk.update(imgs[i], dets[i])
         out.append((est.state, est.box_xywh_px.copy(), est.score))
     return out
 
@@ -104,14 +104,14 @@ def test_a_prior_reading_layer_locates_again_when_the_prior_moved():
         layer = Recording(cfg)
         layer.priors = []
         trk = Tracker(cfg, None, refiner=layer)
-        trk.select_box(np.array([100.0, 100.0, 20.0, 30.0]), None, image_bgr=img)
+        trk.start(img, None, BoxPrompt(np.array([100.0, 100.0, 20.0, 30.0])))
         trk.predict(0.05, None)
         trk.state = TrackState.COASTING  # the prior is now the (moving) prediction
         trk.ekf.kf.x[4:6, 0] = (30.0, -20.0)  # px/s: each predict moves it
         if early:
             trk.prepare(img, 0.1)
         trk.predict(0.15, None)
-        ests.append(trk.update(none, image_bgr=img))
+        ests.append(trk.update(img, none))
         ests.append(layer.priors)
     (seq, seq_priors, con, con_priors) = ests
     assert len(con_priors) == len(seq_priors) + 1 and np.array_equal(con_priors[-1], seq_priors[-1])
@@ -123,7 +123,7 @@ def _run_learned(cfg, cam, imgs, dets, box, pool, lead: bool, dcf):
     """As _run, with ``lead``: a predict just past the frame's time BEFORE prepare (the real-time app,
     whose IMU-rate predicts have usually passed a frame's capture time when it is processed)."""
     trk = Tracker(cfg, cam, learned=dcf)
-    trk.select_box(box, dets[0], image_bgr=imgs[0])
+    trk.start(imgs[0], dets[0], BoxPrompt(box))
     out = []
     for i in range(1, len(imgs)):
         t = i / 30.0
@@ -135,7 +135,7 @@ def _run_learned(cfg, cam, imgs, dets, box, pool, lead: bool, dcf):
             trk.predict(t + 0.01, np.array([0.0, 0.02, 0.05]))
         if i == SKIPPED:
             continue
-        est = trk.update(dets[i], image_bgr=imgs[i])
+        est = trk.update(imgs[i], dets[i])
         out.append((est.state, est.box_xywh_px.copy(), est.score, est.velocity_pxps.copy()))
     return out
 
@@ -177,18 +177,18 @@ def test_close_joins_the_learned_layers_thread(frames):
     prof, imgs, dets, box = frames
     trk = Tracker(prof.tracker, PinholeCamera.from_config(prof.camera))
     assert trk.learned is not None  # the shipped profile has the learned layer
-    trk.select_box(box, dets[0], image_bgr=imgs[0])
+    trk.start(imgs[0], dets[0], BoxPrompt(box))
 
     def alive():
         return [t for t in threading.enumerate() if t.name.startswith("tracker-learned") and t.is_alive()]
 
     for i in (1, 2):
         trk.prepare(imgs[i], i / 30.0)
-        trk.update(dets[i], image_bgr=imgs[i])
+        trk.update(imgs[i], dets[i])
     assert alive()
     trk.close()
     assert not alive()
     trk.prepare(imgs[3], 3 / 30.0)
-    assert trk.update(dets[3], image_bgr=imgs[3]).state is not None
+    assert trk.update(imgs[3], dets[3]).state is not None
     trk.close()
     assert not alive()

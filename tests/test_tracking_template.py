@@ -8,7 +8,7 @@ import pytest
 from pydantic import ValidationError
 
 from companion.config import TrackerConfig
-from companion.messages import Detections, TrackState
+from companion.messages import BoxPrompt, Detections, PointPrompt, TrackState
 from companion.tracking import Tracker
 from companion.tracking.template import NanoTemplate, NccTemplate, TemplateError, build_template_layer
 
@@ -88,9 +88,9 @@ def test_fuse_rules():
 def test_tracker_carries_missing_detections_with_the_template(carry):
     tr = Tracker(_cfg(template_carry=carry), None, refiner=build_template_layer(_cfg(template_carry=carry)))
     d0 = Detections(0.0, 0, (320, 240), np.array([[100, 100, 20, 30]], np.float32), np.ones(1, np.float32))
-    tr.select_point(d0, 110, 115, image_bgr=_image(100, 100))
+    tr.start(_image(100, 100), d0, PointPrompt(110, 115))
     for k in range(1, 6):
-        est = tr.update(Detections.empty(0.1 * k, k, (320, 240)), image_bgr=_image(100 + 3 * k, 100))
+        est = tr.update(_image(100 + 3 * k, 100), Detections.empty(0.1 * k, k, (320, 240)))
     if carry:
         assert est.state == TrackState.TRACKING
         assert abs(est.measured_box_xywh_px[0] - 115) <= 2
@@ -110,8 +110,8 @@ def test_template_lead_rejects_a_disagreeing_distractor(lead):
     # distractor is not chosen, the template carries; without it the tracker jumps.
     cfg = _cfg(template_lead=lead, accept_score_min=0.3, lambda_ekf=0.0)
     tr = Tracker(cfg, None, refiner=build_template_layer(cfg))
-    tr.select_point(_dets(0.0, 0, [[100, 100, 20, 30]]), 110, 115, image_bgr=_image(100, 100))
-    est = tr.update(_dets(0.1, 1, [[88, 104, 20, 30]]), image_bgr=_image(103, 100))
+    tr.start(_image(100, 100), _dets(0.0, 0, [[100, 100, 20, 30]]), PointPrompt(110, 115))
+    est = tr.update(_image(103, 100), _dets(0.1, 1, [[88, 104, 20, 30]]))
     if lead:
         assert est.state == TrackState.TRACKING and abs(est.measured_box_xywh_px[0] - 103) <= 2
     else:
@@ -124,22 +124,22 @@ def test_template_lead_lets_a_disagreeing_proposal_re_acquire_on_the_next_frame(
     # re-acquisition on the next one.
     cfg = _cfg(template_lead=True, accept_score_min=0.3, reacquire_score_min=0.3, lambda_ekf=0.0)
     tr = Tracker(cfg, None, refiner=build_template_layer(cfg))
-    tr.select_point(_dets(0.0, 0, [[100, 100, 20, 30]]), 110, 115, image_bgr=_image(100, 100))
-    est = tr.update(_dets(0.1, 1, [[88, 104, 20, 30]]), image_bgr=_image(103, 100))
+    tr.start(_image(100, 100), _dets(0.0, 0, [[100, 100, 20, 30]]), PointPrompt(110, 115))
+    est = tr.update(_image(103, 100), _dets(0.1, 1, [[88, 104, 20, 30]]))
     assert est.state == TrackState.TRACKING and abs(est.measured_box_xywh_px[0] - 103) <= 2
-    est = tr.update(_dets(0.2, 2, [[88, 104, 20, 30]]), image_bgr=_image(106, 100))
+    est = tr.update(_image(106, 100), _dets(0.2, 2, [[88, 104, 20, 30]]))
     assert abs(est.measured_box_xywh_px[0] - 88) <= 1
 
 
 def test_lambda_ekf_no_gyro_applies_only_until_a_gyro_sample():
     cfg = TrackerConfig(lambda_ekf=3.0, lambda_ekf_no_gyro=0.0)
     tr = Tracker(cfg, None, refiner=None)
-    tr.select_point(_dets(0.0, 0, [[100, 100, 20, 30]]), 110, 115)
-    tr.update(_dets(0.1, 1, [[102, 100, 20, 30]]))
+    tr.start(None, _dets(0.0, 0, [[100, 100, 20, 30]]), PointPrompt(110, 115))
+    tr.update(None, _dets(0.1, 1, [[102, 100, 20, 30]]))
     assert tr.last_terms["ekf"] >= 0 and tr._gyro_seen is False
     s0 = tr._score
     tr.predict(0.15, np.zeros(3))
-    tr.update(_dets(0.2, 2, [[104, 100, 20, 30]]))
+    tr.update(None, _dets(0.2, 2, [[104, 100, 20, 30]]))
     assert tr._gyro_seen and tr._score > s0  # the EKF term now counts
 
 
@@ -196,9 +196,9 @@ def test_nanotrack_layer_tracks_and_drives_the_tracker():
     cfg = _nano_cfg(NANO)
     tr = Tracker(cfg, None, refiner=build_template_layer(cfg))
     d0 = Detections(0.0, 0, (640, 480), np.array([[200, 200, 40, 60]], np.float32), np.ones(1, np.float32))
-    tr.select_point(d0, 220, 230, image_bgr=big(100, 100))
+    tr.start(big(100, 100), d0, PointPrompt(220, 230))
     for k in range(1, 5):
-        est = tr.update(Detections.empty(0.1 * k, k, (640, 480)), image_bgr=big(100 + 3 * k, 100))
+        est = tr.update(big(100 + 3 * k, 100), Detections.empty(0.1 * k, k, (640, 480)))
     assert est.state == TrackState.TRACKING
     assert abs(est.measured_box_xywh_px[0] - (200 + 24)) <= 5
 
@@ -256,15 +256,15 @@ def test_a_confident_nanotrack_leads_the_correlation_filter_and_the_state_says_w
     cfg = _nano_cfg(NANO, template_blend=0.3, template_min_conf=0.9, template_lead=True, lambda_dcf=3.0)
     dcf = _ScriptedDcf()
     tr = Tracker(cfg, None, refiner=build_template_layer(cfg), learned=dcf)
-    tr.select_box(np.array([200.0, 200.0, 40.0, 60.0]), Detections.empty(0.0, 0, (640, 480)), image_bgr=big(100, 100))
+    tr.start(big(100, 100), Detections.empty(0.0, 0, (640, 480)), BoxPrompt(np.array([200.0, 200.0, 40.0, 60.0])))
     for k in range(1, 6):
-        est = tr.update(Detections.empty(0.1 * k, k, (640, 480)), image_bgr=big(100 + 5 * k, 100))
+        est = tr.update(big(100 + 5 * k, 100), Detections.empty(0.1 * k, k, (640, 480)))
         if k >= 3:  # 30 px and more from the filter's peak (IOU < 0.3): they disagree
             assert est.state == TrackState.COASTING
             # the estimate follows the template (the EKF lags it a few px), not the filter's peak at x = 200
             assert abs(est.box_xywh_px[0] - (200 + 10 * k)) <= 10 and est.box_xywh_px[0] >= 220
     dcf.at = np.array([260.0, 200.0, 40.0, 60.0])  # the filter finds the target again
-    est = tr.update(Detections.empty(0.6, 6, (640, 480)), image_bgr=big(130, 100))
+    est = tr.update(big(130, 100), Detections.empty(0.6, 6, (640, 480)))
     assert est.state == TrackState.TRACKING and abs(est.measured_box_xywh_px[0] - 260) <= 5
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 
 from companion.config import TrackerConfig
-from companion.messages import Detections, TrackState
+from companion.messages import BoxPrompt, Detections, PointPrompt, TrackState
 from companion.protocols import TargetTracker
 from companion.tracking import Tracker
 
@@ -34,37 +34,53 @@ def test_protocol_and_point_selection():
     tr = Tracker(TrackerConfig(), None)
     assert isinstance(tr, TargetTracker)
     boxes = [[10, 10, 20, 20], _target(0), [300, 300, 50, 50]]
-    est = tr.select_point(_dets(0.0, 0, boxes), 125.0, 225.0)
+    est = tr.start(None, _dets(0.0, 0, boxes), PointPrompt(125.0, 225.0))
     assert est.state == TrackState.TRACKING
     np.testing.assert_allclose(est.box_xywh_px, _target(0))
     assert tr.mask_box() is not None
 
 
+def test_start_takes_a_tracker_prompt_only():
+    """One face: start(image, detections, prompt) with a PointPrompt / BoxPrompt (the operator's
+    inbox's own types), nothing else."""
+    import pytest
+
+    from companion.io import prompt as operator_prompt
+
+    assert operator_prompt.PointPrompt is PointPrompt and operator_prompt.BoxPrompt is BoxPrompt
+    tr = Tracker(TrackerConfig(), None)
+    for bad in ((125.0, 225.0), operator_prompt.Release(), None):
+        with pytest.raises(TypeError, match="not a tracker prompt"):
+            tr.start(None, _dets(0.0, 0, [_target(0)]), bad)
+    assert not hasattr(tr, "select_point") and not hasattr(tr, "select_box")
+    assert tr.start(None, _dets(0.0, 0, [_target(0)]), BoxPrompt(tuple(_target(0)))).state == TrackState.TRACKING
+
+
 def test_bad_prompts_and_inputs_give_defined_results():
     tr = Tracker(TrackerConfig(), None)
-    assert tr.select_point(_dets(0.0, 0, [[10, 10, 20, 20]]), 700.0, 10.0).state == TrackState.IDLE  # outside
-    assert tr.select_point(_dets(0.0, 0, [[10, 10, 20, 20]]), -1.0, 10.0).state == TrackState.IDLE
-    assert tr.select_point(_dets(0.0, 0, [[10, 10, 20, 20]]), float("nan"), 10.0).state == TrackState.IDLE
-    assert tr.select_point(Detections.empty(0.0, 0, (640, 480)), 10.0, 10.0).state == TrackState.IDLE
-    assert tr.select_point(_dets(0.0, 0, [[np.nan, 10, 20, 20]]), 10.0, 10.0).state == TrackState.IDLE
+    assert tr.start(None, _dets(0.0, 0, [[10, 10, 20, 20]]), PointPrompt(700.0, 10.0)).state == TrackState.IDLE  # outside
+    assert tr.start(None, _dets(0.0, 0, [[10, 10, 20, 20]]), PointPrompt(-1.0, 10.0)).state == TrackState.IDLE
+    assert tr.start(None, _dets(0.0, 0, [[10, 10, 20, 20]]), PointPrompt(float("nan"), 10.0)).state == TrackState.IDLE
+    assert tr.start(None, Detections.empty(0.0, 0, (640, 480)), PointPrompt(10.0, 10.0)).state == TrackState.IDLE
+    assert tr.start(None, _dets(0.0, 0, [[np.nan, 10, 20, 20]]), PointPrompt(10.0, 10.0)).state == TrackState.IDLE
     assert tr.mask_box() is None
-    assert tr.update(_dets(0.1, 1, [[10, 10, 20, 20]])).state == TrackState.IDLE
+    assert tr.update(None, _dets(0.1, 1, [[10, 10, 20, 20]])).state == TrackState.IDLE
     assert tr.predict(0.2, np.zeros(3)).state == TrackState.IDLE
-    assert tr.select_box(np.array([np.nan, 0, 1, 1])).state == TrackState.IDLE
-    assert tr.select_box(np.array([0, 0, -1, 1])).state == TrackState.IDLE
+    assert tr.start(None, None, BoxPrompt(np.array([np.nan, 0, 1, 1]))).state == TrackState.IDLE
+    assert tr.start(None, None, BoxPrompt(np.array([0, 0, -1, 1]))).state == TrackState.IDLE
     # Tracking: NaN boxes are never chosen, empty detections coast, NaN gyro is ignored.
-    tr.select_box(_target(0), _dets(0.0, 0, [_target(0)]))
-    est = tr.update(_dets(0.1, 1, [[np.nan, np.nan, np.nan, np.nan], _target(1)]))
+    tr.start(None, _dets(0.0, 0, [_target(0)]), BoxPrompt(_target(0)))
+    est = tr.update(None, _dets(0.1, 1, [[np.nan, np.nan, np.nan, np.nan], _target(1)]))
     assert est.state == TrackState.TRACKING
     np.testing.assert_allclose(est.measured_box_xywh_px, _target(1))
-    est = tr.update(Detections.empty(0.2, 2, (640, 480)))
+    est = tr.update(None, Detections.empty(0.2, 2, (640, 480)))
     assert est.state == TrackState.COASTING and est.measured_box_xywh_px is None
     est = tr.predict(0.25, np.array([np.nan, 0.0, 0.0]))
     assert np.all(np.isfinite(est.box_xywh_px))
     # Features of the wrong shape are ignored rather than raising.
     bad = Detections(t_s=0.3, frame_seq=3, image_size_wh_px=(640, 480), boxes_xywh_px=np.array([_target(3)], np.float32),
                      scores=np.ones(1, np.float32), features=np.ones((5, 3), np.float32))
-    assert tr.update(bad).state in (TrackState.TRACKING, TrackState.COASTING)
+    assert tr.update(None, bad).state in (TrackState.TRACKING, TrackState.COASTING)
     tr.release()
     assert tr.mask_box() is None and tr.predict(1.0, None).state == TrackState.IDLE
 
@@ -72,7 +88,7 @@ def test_bad_prompts_and_inputs_give_defined_results():
 def test_tracks_among_distractors_with_jitter_and_misses():
     tr = Tracker(TrackerConfig(), None)
     d0 = _dets(0.0, 0, [_target(0), [400, 100, 40, 60]], [_feat(F_TARGET), _feat()])
-    tr.select_point(d0, 120.0, 230.0)
+    tr.start(None, d0, PointPrompt(120.0, 230.0))
     hits = 0
     for k in range(1, 40):
         t = 0.1 * k
@@ -82,7 +98,7 @@ def test_tracks_among_distractors_with_jitter_and_misses():
         feats = [_feat(F_TARGET), _feat(), _feat()]
         if k % 7 == 0:  # detector missed the target
             boxes, feats = boxes[1:], feats[1:]
-        est = tr.update(_dets(t, k, boxes, feats))
+        est = tr.update(None, _dets(t, k, boxes, feats))
         if k % 7 and est.state == TrackState.TRACKING:
             assert np.abs(est.measured_box_xywh_px[0] - _target(k)[0]) < 10
             hits += 1
@@ -93,12 +109,12 @@ def test_tracks_among_distractors_with_jitter_and_misses():
 def test_hidden_target_is_coasted_then_reacquired_by_appearance():
     cfg = TrackerConfig(coast_timeout_s=2.0)
     tr = Tracker(cfg, None)
-    tr.select_point(_dets(0.0, 0, [_target(0)], [_feat(F_TARGET)]), 120.0, 230.0)
+    tr.start(None, _dets(0.0, 0, [_target(0)], [_feat(F_TARGET)]), PointPrompt(120.0, 230.0))
     for k in range(1, 10):
-        tr.update(_dets(0.1 * k, k, [_target(k), [500, 50, 40, 60]], [_feat(F_TARGET), _feat()]))
+        tr.update(None, _dets(0.1 * k, k, [_target(k), [500, 50, 40, 60]], [_feat(F_TARGET), _feat()]))
     # Hidden for 8 frames (0.8 s): a distractor stays visible.
     for k in range(10, 18):
-        est = tr.update(_dets(0.1 * k, k, [[500, 50, 40, 60]], [_feat()]))
+        est = tr.update(None, _dets(0.1 * k, k, [[500, 50, 40, 60]], [_feat()]))
         assert est.state == TrackState.COASTING
         assert est.since_update_s > 0
     # It reappears off its predicted path (no IOU with the prediction), beside a look-alike
@@ -106,31 +122,31 @@ def test_hidden_target_is_coasted_then_reacquired_by_appearance():
     pred = tr.predict(1.8, None).box_xywh_px
     reappear = pred + [60.0, 30.0, 0, 0]
     decoy = pred + [5.0, 0.0, 0, 0]
-    est = tr.update(_dets(1.8, 18, [decoy, reappear], [_feat(), _feat(F_TARGET)]))
+    est = tr.update(None, _dets(1.8, 18, [decoy, reappear], [_feat(), _feat(F_TARGET)]))
     assert est.state == TrackState.TRACKING
     np.testing.assert_allclose(est.measured_box_xywh_px, reappear)
 
 
 def test_lost_after_timeout_and_reacquired_anywhere():
     tr = Tracker(TrackerConfig(coast_timeout_s=1.0), None)
-    tr.select_point(_dets(0.0, 0, [_target(0)], [_feat(F_TARGET)]), 120.0, 230.0)
-    tr.update(_dets(0.1, 1, [_target(1)], [_feat(F_TARGET)]))
-    assert tr.update(Detections.empty(0.5, 2, (640, 480))).state == TrackState.COASTING
+    tr.start(None, _dets(0.0, 0, [_target(0)], [_feat(F_TARGET)]), PointPrompt(120.0, 230.0))
+    tr.update(None, _dets(0.1, 1, [_target(1)], [_feat(F_TARGET)]))
+    assert tr.update(None, Detections.empty(0.5, 2, (640, 480))).state == TrackState.COASTING
     assert tr.predict(1.0, None).state == TrackState.COASTING
     assert tr.predict(1.2, None).state == TrackState.LOST  # 1.1 s since the last association
-    assert tr.update(_dets(1.3, 3, [[600, 20, 10, 10]], [_feat()])).state == TrackState.LOST  # not it
+    assert tr.update(None, _dets(1.3, 3, [[600, 20, 10, 10]], [_feat()])).state == TrackState.LOST  # not it
     far = np.array([20.0, 400.0, 40.0, 60.0])
-    est = tr.update(_dets(1.4, 4, [[600, 20, 10, 10], far], [_feat(), _feat(F_TARGET)]))
+    est = tr.update(None, _dets(1.4, 4, [[600, 20, 10, 10], far], [_feat(), _feat(F_TARGET)]))
     assert est.state == TrackState.TRACKING
     np.testing.assert_allclose(est.measured_box_xywh_px, far)
 
 
 def test_masked_refeed_feeds_the_memory():
     tr = Tracker(TrackerConfig(memory_alpha=0.5), None)
-    tr.select_point(_dets(0.0, 0, [_target(0)], [_feat(F_TARGET, 0.0)]), 120.0, 230.0)
+    tr.start(None, _dets(0.0, 0, [_target(0)], [_feat(F_TARGET, 0.0)]), PointPrompt(120.0, 230.0))
     other = _feat()
     d = _dets(0.1, 1, [_target(1)], [_feat()], target_feature=other.astype(np.float32), mask_box=_target(1))
-    tr.update(d)
+    tr.update(None, d)
     expect = 0.5 * F_TARGET + 0.5 * other
     np.testing.assert_allclose(tr.memory.vector, expect / np.linalg.norm(expect), atol=1e-5)
 
@@ -139,7 +155,7 @@ def test_predict_at_imu_rate_is_gyro_compensated():
     from companion.frames import PinholeCamera
     cam = PinholeCamera(600, 600, 320, 240, 640, 480)
     tr = Tracker(TrackerConfig(), cam)
-    tr.select_box(np.array([300.0, 220.0, 40.0, 40.0]), _dets(0.0, 0, [[300, 220, 40, 40]]))
+    tr.start(None, _dets(0.0, 0, [[300, 220, 40, 40]]), BoxPrompt(np.array([300.0, 220.0, 40.0, 40.0])))
     for i in range(1, 21):
         est = tr.predict(0.01 * i, np.array([0.0, 0.0, 0.5]))  # yaw right: the scene moves left
     assert est.box_xywh_px[0] < 300.0 - 50.0
@@ -159,7 +175,7 @@ def test_click_inside_a_tiny_far_target_starts_on_it():
     # centre is a box of ground just beside it, and a large region holds it off-centre
     boxes = [[812, 400, 30, 30], [600, 300, 400, 300], [100, 100, 50, 50]]
     tr = Tracker(TrackerConfig(), None)
-    est = tr.select_point(_dets(0.0, 0, boxes, size=(1280, 720)), 807.0, 415.0, image_bgr=img)
+    est = tr.start(img, _dets(0.0, 0, boxes, size=(1280, 720)), PointPrompt(807.0, 415.0))
     assert est.state == TrackState.TRACKING
     b = est.box_xywh_px
     assert b[0] <= 807.0 <= b[0] + b[2] and b[1] <= 415.0 <= b[1] + b[3]
@@ -192,13 +208,13 @@ def test_learned_layer_follows_the_target_and_coasts_when_it_is_gone():
         return img
 
     none = lambda k: _dets(k / 10, k, np.zeros((0, 4)), size=(480, 360))  # noqa: E731
-    est = tr.select_box(np.array([150.0, 150.0, 40.0, 48.0]), none(0), image_bgr=frame(0))
+    est = tr.start(frame(0), none(0), BoxPrompt(np.array([150.0, 150.0, 40.0, 48.0])))
     assert est.state == TrackState.TRACKING
     for k in range(1, 15):
-        est = tr.update(none(k), image_bgr=frame(k))
+        est = tr.update(frame(k), none(k))
         assert est.state == TrackState.TRACKING, k
         assert abs(est.box_xywh_px[0] - (150 + 4 * k)) < 8 and abs(est.box_xywh_px[1] - 150) < 8, (k, est.box_xywh_px)
-    states = [tr.update(none(k), image_bgr=frame(k, visible=False)).state for k in range(15, 25)]
+    states = [tr.update(frame(k, visible=False), none(k)).state for k in range(15, 25)]
     assert TrackState.TRACKING not in states[2:], states
 
 
@@ -220,14 +236,14 @@ def test_layers_learn_nothing_from_a_box_the_learned_layer_does_not_confirm():
         return img
 
     dets = lambda k, box: _dets(k / 10, k, [box], size=(480, 360))  # noqa: E731
-    tr.select_box(np.array([150.0, 150.0, 40.0, 48.0]), dets(0, [150, 150, 40, 48]), image_bgr=frame(0))
+    tr.start(frame(0), dets(0, [150, 150, 40, 48]), BoxPrompt(np.array([150.0, 150.0, 40.0, 48.0])))
     for k in range(1, 8):
-        assert tr.update(dets(k, [150 + 4 * k, 150, 40, 48]), image_bgr=frame(k)).state == TrackState.TRACKING
+        assert tr.update(frame(k), dets(k, [150 + 4 * k, 150, 40, 48])).state == TrackState.TRACKING
     learnt = tr.learned.filter.frames
     tmpl = tr.refiner._tmpl.copy()
     states = []
     for k in range(8, 16):  # gone; the only proposal drifts over the background
-        states.append(tr.update(dets(k, [182 + 2 * (k - 8), 150, 40, 48]), image_bgr=frame(k, visible=False)).state)
+        states.append(tr.update(frame(k, visible=False), dets(k, [182 + 2 * (k - 8), 150, 40, 48])).state)
     assert TrackState.TRACKING not in states[2:], states
     np.testing.assert_allclose(tr.predict(1.6, None).box_xywh_px[0], 196, atol=4)  # the estimate followed it
     assert tr.learned.filter.frames <= learnt + 2  # at most the frames still confirmed as it left
@@ -242,11 +258,11 @@ def test_the_estimate_carries_the_detectors_hints():
     tr = Tracker(cfg, None)
     idle = tr.predict(0.0, None)
     assert not idle.full_search and idle.mask_box_xywh_px is None
-    assert not tr.select_box(_target(0), _dets(0.0, 0, [_target(0)])).full_search
-    assert not tr.update(_dets(0.1, 1, [_target(1)])).full_search
-    est = tr.update(_dets(0.15, 2, [_target(2)]))
+    assert not tr.start(None, _dets(0.0, 0, [_target(0)]), BoxPrompt(_target(0))).full_search
+    assert not tr.update(None, _dets(0.1, 1, [_target(1)])).full_search
+    est = tr.update(None, _dets(0.15, 2, [_target(2)]))
     np.testing.assert_array_equal(est.mask_box_xywh_px, _target(2))  # tracking: the chosen box
-    est = tr.update(Detections.empty(0.2, 3, (640, 480)))
+    est = tr.update(None, Detections.empty(0.2, 3, (640, 480)))
     assert est.state == TrackState.COASTING and est.full_search
     np.testing.assert_array_equal(est.mask_box_xywh_px, tr.mask_box())  # coasting: the prediction
     est = tr.predict(1.0, None)
@@ -293,9 +309,9 @@ def test_a_weak_filter_peak_moves_the_box_little_a_sharp_one_halfway():
     for psr in (11.0, 1000.0):
         dcf = _ScriptedFilter()
         tr = Tracker(TrackerConfig(lambda_dcf=3.0, dcf_psr_min=10.0), None, refiner=None, learned=dcf)
-        tr.select_box(np.array([200.0, 200.0, 40.0, 60.0]), _dets(0.0, 0, [[200, 200, 40, 60]]), image_bgr=img)
+        tr.start(img, _dets(0.0, 0, [[200, 200, 40, 60]]), BoxPrompt(np.array([200.0, 200.0, 40.0, 60.0])))
         dcf.psr, dcf.at = psr, np.array([232.0, 230.0])  # 12 px right of the proposal's centre
-        est = tr.update(_dets(0.1, 1, [[200, 200, 40, 60]]), image_bgr=img)
+        est = tr.update(img, _dets(0.1, 1, [[200, 200, 40, 60]]))
         assert est.state == TrackState.TRACKING
         shifts[psr] = est.measured_box_xywh_px[0] - 200.0
     assert 0 < shifts[11.0] < 1.2 and abs(shifts[1000.0] - 6.0) < 0.1, shifts

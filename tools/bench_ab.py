@@ -8,7 +8,7 @@
 One worker process per tree (its own ``PYTHONPATH``, so each imports its own ``companion``), each
 running the product's tracking path as the app does on every frame -- ``tracker.mask_box()``,
 ``perception.process(frame, mask)`` (with ``tracker.prepare(image, t_s)`` in a helper thread meanwhile
-when the tree's tracker has it), ``tracker.update(detections, image_bgr=frame)`` -- over the
+when the tree's tracker has it), ``tracker.update(image, detections)`` -- over the
 first 60 frames of ``shared/data/sot/person11`` resized to 960x544 (the tracker started from the
 annotated box, restarted at each pass), embedded detector of the ``indoor`` profile.  The parent
 tells the workers in turn (A, B, A, B ...) to run ``--chunk`` frames, so a load spike from other
@@ -66,6 +66,19 @@ def _worker() -> int:
     perc = build_perception(prof)
     trk = Tracker(prof.tracker, PinholeCamera.from_config(prof.camera))
     prepare = getattr(trk, "prepare", None)  # as the app's perception stage: overlapped with process()
+    if hasattr(trk, "start"):  # the tree's face: start(image, detections, prompt) / update(image, detections)
+        from companion.messages import BoxPrompt
+
+        def start(img, d, box):
+            return trk.start(img, d, BoxPrompt(box))
+
+        update = trk.update
+    else:  # a tree from before it: select_box(box, detections, image_bgr=) / update(detections, image_bgr=)
+        def start(img, d, box):
+            return trk.select_box(box, d, image_bgr=img)
+
+        def update(img, d):
+            return trk.update(d, image_bgr=img)
     pool = ThreadPoolExecutor(max_workers=1) if prepare is not None else None
     state = {"i": len(imgs)}
 
@@ -78,7 +91,7 @@ def _worker() -> int:
         i = state["i"]
         if i >= len(imgs):  # (re)start on the annotated box of frame 0
             d = perc.process(Frame(t_s=0.0, seq=0, image_bgr=imgs[0]))
-            trk.select_box(gt[0] * s, d, image_bgr=imgs[0])
+            start(imgs[0], d, gt[0] * s)
             i = 1
         state["i"] = i + 1
         fr = Frame(t_s=i / 30.0, seq=i, image_bgr=imgs[i])
@@ -88,7 +101,7 @@ def _worker() -> int:
         d = perc.process(fr, mask)
         p_cpu = fut.result() if fut is not None else 0.0
         u0 = time.thread_time()
-        trk.update(d, image_bgr=fr.image_bgr)
+        update(fr.image_bgr, d)
         u_cpu = time.thread_time() - u0
         return time.perf_counter() - w0, time.process_time() - c0, p_cpu, u_cpu
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from companion.config import load_profile
 from companion.eval.datasets import find_sequences
-from companion.messages import Detections
+from companion.messages import BoxPrompt, Detections
 from companion.tracking import Tracker
 
 
@@ -34,7 +34,7 @@ def run(seq, images, cfg, app_lock: bool, seconds: float) -> dict:
         return Detections(t, i, (w, h), seq.gt_xywh[i][None].astype(np.float32), np.ones(1, np.float32))
 
     t0 = time.monotonic()
-    tr.select_box(seq.gt_xywh[0], dets(0, t0), image_bgr=images[0])
+    tr.start(images[0], dets(0, t0), BoxPrompt(seq.gt_xywh[0]))
     stop = threading.Event()
     n_upd = [0]
     upd_ms = []
@@ -46,9 +46,9 @@ def run(seq, images, cfg, app_lock: bool, seconds: float) -> dict:
             a = time.perf_counter()
             if app_lock:
                 with lock:
-                    tr.update(dets(k, time.monotonic()), image_bgr=images[k])
+                    tr.update(images[k], dets(k, time.monotonic()))
             else:
-                tr.update(dets(k, time.monotonic()), image_bgr=images[k])
+                tr.update(images[k], dets(k, time.monotonic()))
             upd_ms.append(1e3 * (time.perf_counter() - a))
             n_upd[0] += 1
             i += 1

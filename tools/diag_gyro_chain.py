@@ -262,7 +262,7 @@ def replay_tracker(out: Path, latency_s: float, window_s=(-0.2, 1.5)):
     """Replay the sim's truth (rates, true boxes) through Tracker with frames ``latency_s`` late.
     Returns (max |prediction - true box| v at association, px; max |EKF velocity v| px/s)."""
     from companion.config import load_profile
-    from companion.messages import Detections
+    from companion.messages import BoxPrompt, Detections
     from companion.tracking.tracker import Tracker
 
     rows = [json.loads(x) for x in open(out / "truth.jsonl")]
@@ -279,7 +279,7 @@ def replay_tracker(out: Path, latency_s: float, window_s=(-0.2, 1.5)):
 
     trk = Tracker(prof.tracker, cam)
     start = [f for f in fr if f["t_s"] > go - 1.0][0]
-    trk.select_box(np.array(start["truth"]), dets(start))
+    trk.start(None, dets(start), BoxPrompt(np.array(start["truth"])))
     queue = [f for f in fr if f["t_s"] > start["t_s"]]
     tau, errs, vels = start["t_s"], [], []
     while queue and tau < go + window_s[1]:
@@ -290,7 +290,7 @@ def replay_tracker(out: Path, latency_s: float, window_s=(-0.2, 1.5)):
             pred = trk.ekf.box
             if hasattr(trk, "_motion_since"):
                 pred[:2] -= trk._motion_since(f["t_s"])  # what association compares the frame with
-            trk.update(dets(f))
+            trk.update(None, dets(f))
             if go + window_s[0] < f["t_s"] < go + window_s[1]:
                 errs.append((pred[1] + pred[3] / 2) - (f["truth"][1] + f["truth"][3] / 2))
                 vels.append(trk.ekf.velocity[1])

@@ -9,7 +9,7 @@ Per frame, as the app and ``companion bench`` do: ``tracker.mask_box()``, ``trac
 t_s)`` in a helper thread while ``perception.process(frame, mask)`` runs, then ``--predicts`` calls
 of ``tracker.predict`` (a small synthetic gyro; the IMU-rate predicts that run between a frame's
 capture and its update in the app, here after prepare() is done so the replay is deterministic),
-then ``tracker.update(detections, image)``; ``--lead``: one predict just past the frame's time before
+then ``tracker.update(image, detections)``; ``--lead``: one predict just past the frame's time before
 it is prepared (the real-time app: the IMU-rate predicts usually have passed a frame's capture time
 when the perception worker takes it).  Frames of ``shared/data/sot`` resized to 960x544, the
 tracker started from the first annotated box, embedded detector of ``--profile`` (default indoor).
@@ -44,7 +44,7 @@ def replay(args) -> int:
 
     from companion.config import load_profile
     from companion.frames import PinholeCamera
-    from companion.messages import Frame
+    from companion.messages import BoxPrompt, Frame
     from companion.perception import build_perception
     from companion.tracking import Tracker
 
@@ -67,7 +67,7 @@ def replay(args) -> int:
             fr = Frame(t_s=i * dt_s, seq=i, image_bgr=img)
             if i == 0:
                 d = perc.process(fr)
-                est = trk.select_box((gt[0] - [1, 1, 0, 0]) * s, d, image_bgr=img)
+                est = trk.start(img, d, BoxPrompt((gt[0] - [1, 1, 0, 0]) * s))
             else:
                 if args.lead:  # the state already past the frame's time when it is prepared (real time)
                     trk.predict(fr.t_s + 0.001, np.array([0.01, -0.02, 0.005]))
@@ -79,7 +79,7 @@ def replay(args) -> int:
                 for k in range(args.predicts):  # the IMU-rate predicts between capture and update
                     g = 0.05 * np.array([np.sin(0.3 * i + k), np.cos(0.2 * i), 0.1 * np.sin(i + 2 * k)])
                     trk.predict(fr.t_s + (k + 1) * dt_s / (args.predicts + 1), g)
-                est = trk.update(d, image_bgr=img)
+                est = trk.update(img, d)
             out.write(json.dumps({"seq": seq, "i": i, "state": est.state.value, "box": _hex(est.box_xywh_px),
                                   "measured": _hex(est.measured_box_xywh_px), "score": float(est.score).hex(),
                                   "vel": _hex(est.velocity_pxps), "n_det": len(d)}) + "\n")

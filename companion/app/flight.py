@@ -29,7 +29,7 @@ import numpy as np
 
 from companion.app import core as C
 from companion.app.core import FlightCore, TickInputs
-from companion.app.perception_worker import PerceptionStage, image_kw
+from companion.app.perception_worker import PerceptionStage
 from companion.app.state import AppSnapshot, Counters, FlightState, effective_track_state
 from companion.clock import MONOTONIC
 from companion.config import Profile
@@ -111,7 +111,7 @@ class FlightApp:
                 log.warning("observer %s.%s failed: %s", type(obs).__name__, name, e)
 
     def tracker_guard(self):
-        """The app lock around a tracker call that may be slow (update, select_*) -- or
+        """The app lock around a tracker call that may be slow (update, start) -- or
         none when the tracker is safe to ``predict`` concurrently (its own lock, held sub-ms): holding
         the app lock across its pixel work would make the IMU-rate predict skip (``predict_skipped``)."""
         return contextlib.nullcontext() if getattr(self.tracker, "concurrent_predict", False) else self.tracker_lock
@@ -219,8 +219,7 @@ class FlightApp:
         elif isinstance(p, BoxPrompt):
             frame = self.frame
             with self.tracker_guard():
-                est = self.tracker.select_box(np.asarray(p.box_xywh_px, float), self.detections,
-                                              **image_kw(self.tracker.select_box, frame))
+                est = self.tracker.start(None if frame is None else frame.image_bgr, self.detections, p)
             self.selected = est.state != TrackState.IDLE
             self.estimate = est
 

@@ -4,7 +4,7 @@
 the re-feed and ``full_search`` -- a coasting / lost target asks for a whole-frame search -- both
 carried by the tracker's last estimate), ``detect(frame, hints)`` (``perception.process``; errors
 counted, never raised) and ``deliver(frame, detections)`` (a pending point prompt ->
-``tracker.select_point``, else ``tracker.update``).  The real-time supervisor runs the three back to back in a worker thread
+``tracker.start(image, detections, PointPrompt(x, y))``, else ``tracker.update(image, detections)``).  The real-time supervisor runs the three back to back in a worker thread
 (:meth:`PerceptionStage.run_worker`, newest frame only, nothing blocks the control loop); the
 lockstep simulator runs ``capture`` + ``detect`` at the camera instant and ``deliver`` after the
 modelled perception latency.  The tracker sits behind the app's lock (or its own, see
@@ -13,15 +13,13 @@ modelled perception latency.  The tracker sits behind the app's lock (or its own
 
 from __future__ import annotations
 
-import functools
-import inspect
 import logging
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
 
-from companion.messages import Detections, Frame, TrackState
+from companion.messages import Detections, Frame, PointPrompt, TrackState
 
 log = logging.getLogger("companion.app")
 
@@ -34,19 +32,9 @@ class Hints(NamedTuple):
     full_search: bool
 
 
-@functools.lru_cache(maxsize=64)
-def _takes_image(fn) -> bool:
-    try:
-        return "image_bgr" in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
-
-
-def image_kw(method, frame) -> dict:
-    """``{"image_bgr": ...}`` when the tracker method takes the frame (its template layer), else {}."""
-    if frame is None:
-        return {}
-    return {"image_bgr": frame.image_bgr} if _takes_image(getattr(method, "__func__", method)) else {}
+def _image(frame: Frame | None):
+    """The tracker's input from a frame: its image (None without a frame)."""
+    return None if frame is None else frame.image_bgr
 
 
 class PerceptionStage:
@@ -123,11 +111,11 @@ class PerceptionStage:
             with app.tracker_guard():
                 if point is not None:
                     x, y = point
-                    est = trk.select_point(dets, x, y, **image_kw(trk.select_point, frame))
+                    est = trk.start(_image(frame), dets, PointPrompt(x, y))
                     app.selected = est.state != TrackState.IDLE
                     log.info("target selected at (%.0f, %.0f): %s", x, y, est.state.value)
                 elif app.selected:
-                    est = trk.update(dets, **image_kw(trk.update, frame))
+                    est = trk.update(_image(frame), dets)
         except Exception as e:
             app.counters.tracker_errors += 1
             log.error("tracker update failed: %s", e)

@@ -110,7 +110,7 @@ def _sequence(n: int = 60):
 def _tracking_loop(prof, perc, seconds: float) -> dict:
     """The app's per-frame tracking path (``app/perception_worker.py``): ``tracker.mask_box()`` ->
     ``perception.process(frame, mask)`` with ``tracker.prepare(image, t_s)`` (the template
-    layer's work) in a helper thread meanwhile -> ``tracker.update(detections, image_bgr=frame)``, over a real
+    layer's work) in a helper thread meanwhile -> ``tracker.update(image, detections)``, over a real
     sequence (restarted from its first annotated box at each pass), timed per frame and per stage
     (ms, medians)."""
     from concurrent.futures import ThreadPoolExecutor
@@ -118,7 +118,7 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
     import numpy as np
 
     from companion.frames import PinholeCamera
-    from companion.messages import Frame
+    from companion.messages import BoxPrompt, Frame
     from companion.tracking import Tracker
 
     seq = _sequence()
@@ -141,7 +141,7 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
     while t_end is None or time.perf_counter() < t_end or len(rows) < len(imgs):
         if i >= len(imgs):
             d = perc.process(Frame(t_s=0.0, seq=0, image_bgr=imgs[0]))
-            trk.select_box(box, d, image_bgr=imgs[0])
+            trk.start(imgs[0], d, BoxPrompt(box))
             i = 1
         frame = Frame(t_s=i / 30.0, seq=i, image_bgr=imgs[i])
         t0, c0 = time.perf_counter(), time.process_time()
@@ -150,7 +150,7 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
         d = perc.process(frame, mask)
         t_prep, c_prep = fut.result() if fut is not None else (0.0, 0.0)
         t1, u1 = time.perf_counter(), time.thread_time()
-        est = trk.update(d, image_bgr=frame.image_bgr)
+        est = trk.update(frame.image_bgr, d)
         t2, c2, u2 = time.perf_counter(), time.process_time(), time.thread_time()
         i += 1
         if n_warm > 0:

@@ -5,12 +5,13 @@ one: another detector, other tracker weights), and every recorded frame's detect
 
 When the app's tracker was wrapped in tap.py's RecordingTracker, the recording holds every tracker
 call in order on /companion/tracker_call ("calls" mode): the replay re-issues each (predict with the same time and gyro,
-update / select on the re-computed detections of the same frame, release) and compares each result
+update / start on the re-computed detections of the same frame -- a recorded ``select_point`` /
+``select_box`` is a ``start`` with a PointPrompt / BoxPrompt --, release) and compares each result
 with the live one.  Otherwise ("events" mode) it rebuilds the calls from the observer events:
 
 * an attitude sample -> ``tracker.predict(t, gyro)``;
 * a processed frame with an image -> ``perception.process(frame, mask)`` then ``tracker.update`` (or, on the
-  frame where the live tracker started on a target, ``tracker.select_point`` at the operator's
+  frame where the live tracker started on a target, ``tracker.start`` with a PointPrompt at the operator's
   prompt point, or at the centre of the live tracker's first box when no prompt was recorded);
 * a release (recorded prompt, or the live tracker going back to idle) -> ``tracker.release()``.
 
@@ -38,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.messages import Frame, TrackState
+from companion.messages import BoxPrompt, Frame, PointPrompt, TrackState
 
 NAN4 = [math.nan] * 4
 
@@ -250,13 +251,12 @@ def _replay_calls(rec, profile, perception, tracker, frames: _Frames) -> dict[st
                 skipped += 1  # its frame's image was not recorded
                 continue
             img = frames.images.get(seq) if ev.get("image") else None
-            kw = {} if img is None else {"image_bgr": img}
             if op == "update":
-                est = tracker.update(dets, **kw)
+                est = tracker.update(img, dets)
             elif op == "select_point":
-                est = tracker.select_point(dets, float(ev["x_px"]), float(ev["y_px"]), **kw)
+                est = tracker.start(img, dets, PointPrompt(float(ev["x_px"]), float(ev["y_px"])))
             else:
-                est = tracker.select_box(np.asarray(_box(ev["box_xywh_px"]), float), dets, **kw)
+                est = tracker.start(img, dets, BoxPrompt(np.asarray(_box(ev["box_xywh_px"]), float)))
             if seq is None or seq not in frames.truth:
                 continue
             st = est.state.value
@@ -308,9 +308,9 @@ def _replay_events(rec, profile, perception, tracker, frames: _Frames) -> dict[s
             dets, img = frames.dets[seq], frames.images[seq]
             if i in select_at:
                 x, y = select_at[i]
-                replay_est = tracker.select_point(dets, x, y, image_bgr=img)
+                replay_est = tracker.start(img, dets, PointPrompt(x, y))
             else:
-                replay_est = tracker.update(dets, image_bgr=img)
+                replay_est = tracker.update(img, dets)
             open_row = {"seq": seq, "t": dets.t_s, "op": "update", "truth": frames.truth[seq], "image": frames.files[seq]}
     close_row()
     return _summary(rec, events, rows, frames, profile, perception, mode="events",

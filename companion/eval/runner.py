@@ -2,8 +2,8 @@
 
 Protocol (``shared/data/sot/README.md``): each tracker starts from the first annotated box
 (0-based pixels, the OTB / UAV123 protocol); ``companion`` does too with ``init="box"``
-(``select_box``), or with ``init="click"`` from a click at that box's centre (``select_point`` on
-the first frame, as the product starts).  A failure (peer: update() says so; companion: LOST /
+(``start`` with a ``BoxPrompt``), or with ``init="click"`` from a click at that box's centre (a
+``PointPrompt`` on the first frame, as the product starts).  A failure (peer: update() says so; companion: LOST /
 IDLE) is the empty box (x, y, 0, 0) at the last reported corner.  A frame is *reported as tracked*
 when a peer returns a box, and when companion is TRACKING (its COASTING prediction is scored as a
 box but reported as not tracked): the false_tracking / lost_recall metrics.
@@ -19,7 +19,7 @@ import numpy as np
 
 from companion.eval.datasets import Sequence
 from companion.eval.metrics import mean_metrics, sequence_metrics
-from companion.messages import Frame, TrackState
+from companion.messages import BoxPrompt, Frame, PointPrompt, TrackState
 
 
 @dataclass
@@ -178,9 +178,9 @@ class CompanionAdapter:
         det = self._process(image, t_s, truth if truth is not None else box_xywh, None)
         c = np.asarray(box_xywh, float)
         if self.init_mode == "box":
-            est = self.tracker.select_box(c, det, image_bgr=image)
+            est = self.tracker.start(image, det, BoxPrompt(c))
         else:
-            est = self.tracker.select_point(det, c[0] + c[2] / 2, c[1] + c[3] / 2, image_bgr=image)
+            est = self.tracker.start(image, det, PointPrompt(c[0] + c[2] / 2, c[1] + c[3] / 2))
         self._mask, self._full = est.mask_box_xywh_px, est.full_search
         self.states.append(est.state.value)
         if est.state == TrackState.IDLE:
@@ -190,7 +190,7 @@ class CompanionAdapter:
     def track(self, image, t_s=0.0, truth=None):
         # the last estimate's re-detection hint goes with this frame, as in the app's perception stage
         det = self._process(image, t_s, truth, self._mask, self._full)
-        est = self.tracker.update(det, image_bgr=image)
+        est = self.tracker.update(image, det)
         self._mask, self._full = est.mask_box_xywh_px, est.full_search
         self.states.append(est.state.value)
         if est.state == TrackState.TRACKING and est.measured_box_xywh_px is not None:

@@ -16,16 +16,7 @@ import threading
 from collections import deque
 from dataclasses import dataclass
 
-
-@dataclass(frozen=True, slots=True)
-class PointPrompt:
-    x_px: float
-    y_px: float
-
-
-@dataclass(frozen=True, slots=True)
-class BoxPrompt:
-    box_xywh_px: tuple[float, float, float, float]
+from companion.messages import BoxPrompt, PointPrompt  # the tracker's start prompts (re-exported)
 
 
 @dataclass(frozen=True, slots=True)

@@ -10,6 +10,10 @@ flight log's /companion/tracker_call channel)::
     {"op":"select_box","frame_seq"|null,"box_xywh_px":[x,y,w,h],"image":bool, "result":{...}}
     {"op":"release"}
 
+A ``start`` is recorded as ``select_point`` (a PointPrompt) or ``select_box`` (a BoxPrompt), the
+names of the tracker face before ``start(image_bgr, detections, prompt)``, so that recordings old
+and new read and replay alike; ``image`` says whether the call had the frame's image.
+
 (Recordings before the detector's hints travelled in the estimate also hold
 ``{"op":"mask","box_xywh_px":...}`` events: the app asked the tracker for its mask box.)
 
@@ -30,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from companion.io.flightlog import json_safe
-from companion.messages import Detections, TargetEstimate
+from companion.messages import Detections, PointPrompt, TargetEstimate, TrackerPrompt
 
 
 def _out(e: TargetEstimate) -> dict[str, Any]:
@@ -75,20 +79,15 @@ class RecordingTracker:
     def _rec(self, ev: dict) -> None:
         self.recorder.on_tracker_call(ev)
 
-    @staticmethod
-    def _kw(image_bgr) -> dict:
-        return {} if image_bgr is None else {"image_bgr": image_bgr}
-
-    def select_point(self, detections: Detections, x_px: float, y_px: float, image_bgr=None) -> TargetEstimate:
-        est = self.inner.select_point(detections, x_px, y_px, **self._kw(image_bgr))
+    def start(self, image_bgr, detections: Detections | None, prompt: TrackerPrompt) -> TargetEstimate:
+        est = self.inner.start(image_bgr, detections, prompt)
         if not self._hooked:
-            self._on_call("select_point", est, detections=detections, x_px=x_px, y_px=y_px, img=image_bgr is not None)
-        return est
-
-    def select_box(self, box_xywh_px: np.ndarray, detections: Detections | None = None, image_bgr=None) -> TargetEstimate:
-        est = self.inner.select_box(box_xywh_px, detections, **self._kw(image_bgr))
-        if not self._hooked:
-            self._on_call("select_box", est, box_xywh_px=box_xywh_px, detections=detections, img=image_bgr is not None)
+            if isinstance(prompt, PointPrompt):
+                self._on_call("select_point", est, detections=detections, x_px=prompt.x_px, y_px=prompt.y_px,
+                              img=image_bgr is not None)
+            else:
+                self._on_call("select_box", est, box_xywh_px=prompt.box_xywh_px, detections=detections,
+                              img=image_bgr is not None)
         return est
 
     def predict(self, t_s: float, gyro_frd_radps: np.ndarray | None) -> TargetEstimate:
@@ -97,8 +96,8 @@ class RecordingTracker:
             self._on_call("predict", est, t_s=t_s, gyro_frd_radps=gyro_frd_radps)
         return est
 
-    def update(self, detections: Detections, image_bgr=None) -> TargetEstimate:
-        est = self.inner.update(detections, **self._kw(image_bgr))
+    def update(self, image_bgr, detections: Detections) -> TargetEstimate:
+        est = self.inner.update(image_bgr, detections)
         if not self._hooked:
             self._on_call("update", est, detections=detections, img=image_bgr is not None)
         return est

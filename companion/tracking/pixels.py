@@ -76,7 +76,7 @@ class PixelPhase:
         return not (self._gyro_seen and self._t is not None and self._t < t_s)
 
     def prepare(self, image_bgr, t_s: float) -> None:
-        """Optional, before ``update(detections, image_bgr)`` with the SAME image object (frame time
+        """Optional, before ``update(image_bgr, detections)`` with the SAME image object (frame time
         ``t_s``), from another thread while the detector runs: the pixel layers' work, now.
         A no-op when idle or without pixel layers."""
         if image_bgr is None or (self.refiner is None and self.learned is None):

@@ -18,7 +18,7 @@ short locked snapshot (advance to the frame's time, the prior box), the heavy pi
 template layer (CSRT / NCC locate, learn, start) with the state lock RELEASED (serialised by a
 second lock, ``_pix_lock``, that ``predict`` never takes), then a short locked commit
 (association + EKF update, recomputed from the state as it is then, so predicts that ran
-meanwhile are accounted for by the lag below).  A ``select``/``release`` during the pixel work
+meanwhile are accounted for by the lag below).  A ``start``/``release`` during the pixel work
 drops that update's commit.  ``concurrent_predict = True`` tells the app it need not hold its own
 lock around ``update`` (it would stall the IMU-rate ``predict`` again).
 
@@ -39,7 +39,7 @@ import threading
 import numpy as np
 
 from companion.frames import PinholeCamera
-from companion.messages import Detections, TargetEstimate, TrackState
+from companion.messages import BoxPrompt, Detections, PointPrompt, TargetEstimate, TrackerPrompt, TrackState
 from companion.tracking.choice import Choice
 from companion.tracking.click import click_start
 from companion.tracking.colour import ColourIdentity
@@ -53,11 +53,11 @@ class Tracker(Choice, PixelPhase):
     """``Tracker(cfg: TrackerConfig, camera: PinholeCamera | None, refiner="auto", learned="auto")``.
 
     ``refiner="auto"`` builds the profile's template layer (None when it is off), ``learned="auto"``
-    its learned-online layer (``lambda_dcf > 0``).  Both only act when the caller passes the frame
-    (``select_point/select_box/update(..., image_bgr=...)``).
+    its learned-online layer (``lambda_dcf > 0``).  Both only act on frames whose image the caller
+    passes (``start(image_bgr, detections, prompt)`` / ``update(image_bgr, detections)``, not None).
     """
 
-    concurrent_predict = True  # predict() never waits for the pixel work of update()/select_*()
+    concurrent_predict = True  # predict() never waits for the pixel work of update()/start()
 
     def __init__(self, cfg, camera: PinholeCamera | None = None, refiner="auto", learned="auto"):
         self.cfg = cfg
@@ -82,7 +82,7 @@ class Tracker(Choice, PixelPhase):
         # changed the state (predict may run during an update's unlocked pixel phase).
         self.call_hook = None
         self._pix_lock = threading.Lock()  # the template layer's pixel work; order: _pix_lock -> _lock
-        self._gen = 0  # bumped by every reset: an update that straddles a select/release is dropped
+        self._gen = 0  # bumped by every reset: an update that straddles a start/release is dropped
         self._gyro_seen = False  # any finite gyro sample yet (platform property: kept across targets)
         self._pending_learn = None  # (gen, image, box, confirmed) the layers learn before the next locate
         self._reset()
@@ -183,10 +183,21 @@ class Tracker(Choice, PixelPhase):
         return self._disp - self._hist[0][1]  # older than the history: as far back as it goes
 
     # ------------------------------------------------------------------ protocol
-    def select_point(self, detections: Detections, x_px: float, y_px: float, image_bgr=None) -> TargetEstimate:
-        """Start on the object under the point (:func:`companion.tracking.click.click_start`: a
-        proposal that contains it at a plausible scale, else a native-resolution local search of
-        ``image_bgr``; the box contains the click).  IDLE if the point is outside / nothing found."""
+    def start(self, image_bgr, detections: Detections | None, prompt: TrackerPrompt) -> TargetEstimate:
+        """Start on a new target (``TargetTracker.start``).  ``PointPrompt``: the object under the
+        point (:func:`companion.tracking.click.click_start`: a proposal that contains it at a
+        plausible scale, else a native-resolution local search of ``image_bgr``; the box contains
+        the click), IDLE if the point is outside / nothing found.  ``BoxPrompt``: the given box; its
+        appearance is the best-overlapping detection's feature.  The pixel layers start on
+        ``image_bgr`` (none when it is None).  Recorded by ``call_hook`` as ``select_point`` /
+        ``select_box`` (the names recordings have always used)."""
+        if isinstance(prompt, PointPrompt):
+            return self._start_point(image_bgr, detections, prompt.x_px, prompt.y_px)
+        if isinstance(prompt, BoxPrompt):
+            return self._start_box(image_bgr, detections, prompt.box_xywh_px)
+        raise TypeError(f"not a tracker prompt: {prompt!r} (expected PointPrompt or BoxPrompt)")
+
+    def _start_point(self, image_bgr, detections: Detections, x_px: float, y_px: float) -> TargetEstimate:
         with self._pix_lock:
             # the click search is pixel work (local proposals at native resolution): state lock free
             start = click_start(image_bgr, detections, x_px, y_px)
@@ -210,8 +221,7 @@ class Tracker(Choice, PixelPhase):
             feat = self._feature_for(box, detections)
         return self._start(box, t, feat, detections.frame_seq), box, self._gen
 
-    def select_box(self, box_xywh_px: np.ndarray, detections: Detections | None = None, image_bgr=None) -> TargetEstimate:
-        """Start on a given box; its appearance is the best-overlapping detection's feature."""
+    def _start_box(self, image_bgr, detections: Detections | None, box_xywh_px) -> TargetEstimate:
         with self._pix_lock:
             with self._lock:
                 est, box, gen = self._select_box(box_xywh_px, detections)
@@ -272,8 +282,9 @@ class Tracker(Choice, PixelPhase):
             if self.call_hook is not None:
                 self.call_hook("release", None)
 
-    def update(self, detections: Detections, image_bgr=None) -> TargetEstimate:
-        """Associate one frame's detections; ``image_bgr`` feeds the optional template layer.
+    def update(self, image_bgr, detections: Detections) -> TargetEstimate:
+        """Associate one frame's detections; ``image_bgr`` (the same frame's, or None) feeds the
+        pixel layers (template, learned, colour).
 
         Two-phase (see the module docstring): the template layer's pixel work runs with the state
         lock released, so ``predict`` keeps running at IMU rate meanwhile."""
