@@ -124,3 +124,29 @@ def test_a_click_on_one_part_starts_on_the_whole_figure(w, h):
         covered = max(0.0, min(b[0] + b[2], x + w) - max(b[0], x)) * max(0.0, min(b[1] + b[3], y + h) - max(b[1], y))
         # the whole figure (the trousers' box covers 53 % of it), and not much of the ground
         assert covered >= 0.9 * w * h and b[2] * b[3] <= 2 * w * h, (st, (x, y, w, h))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_click_on_a_figure_of_stacked_parts_starts_on_the_whole_figure(seed):
+    """The simulator's walker: hair, face, shirt, a stripe across it, shirt, trousers -- five or six
+    stacked bands of different colours on a textured lawn, clicked at the figure's centre (on the
+    shirt band under the stripe).  No proposal is the figure and each single union of the clicked
+    band with a neighbour is less of an object than the band; the whole is found by the non-greedy
+    growth (a greedy merge stopped on the band: lockstep flights at seed 2 started on a 37x28 box of
+    a 34x130 walker)."""
+    rng = np.random.default_rng(seed)
+    img = np.clip(rng.normal((60, 120, 70), 10, (544, 960, 3)), 0, 255).astype(np.uint8)
+    img = cv2.GaussianBlur(img, (5, 5), 0)
+    x, y, w, h = 463, 203, 34, 130
+    shirt = np.array([30, 40, 200]) + rng.integers(-20, 20, 3)
+    trousers = rng.integers(20, 120, 3)
+    bands = [(0.0, 0.06, (20, 20, 30)), (0.06, 0.18, (110, 140, 190)), (0.18, 0.35, shirt), (0.35, 0.38, 255 - shirt),
+             (0.38, 0.56, shirt), (0.56, 1.0, trousers)]
+    for a, b, c in bands:
+        x0 = x + (w // 4 if b <= 0.18 else 0)  # the head is narrower than the body
+        x1 = x + w - (w // 4 if b <= 0.18 else 0)
+        img[y + int(a * h):y + int(b * h), x0:x1] = np.clip(np.asarray(c) * rng.uniform(0.9, 1.1), 0, 255)
+    cx, cy = x + w / 2, y + h / 2
+    st = click_start(img, None, cx, cy)
+    assert st.box_xywh_px is not None and _contains(st.box_xywh_px, cx, cy)
+    assert _iou(st.box_xywh_px, [x, y, w, h]) >= 0.7, (st, (x, y, w, h))

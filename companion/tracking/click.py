@@ -23,12 +23,14 @@ a neighbour or the background.  Here:
    targets, and reported on the other half (see the issue-13 closing note).
 3. **The whole, not a part** (:func:`merge_parts`): the generator finds an object's parts more
    often than the object (a walker's trousers are one MSER region and one Canny contour, trousers
-   plus shirt plus head are neither), so the choice is often a part.  The chosen box is merged with
-   a proposal that touches it (with or without the click) when the union scores higher than the
-   box, repeatedly: the union's support is the smaller of the two (a whole is found as often as its
-   less often found part), times its *fill* (the parts' share of the union: 1 for a shirt over
-   trousers); its contrast and centredness are its own (a click at a walker's centre is near the
-   centre of the walker, not of his trousers).  No new threshold: the same score decides.
+   plus shirt plus head are neither), so the choice is often a part.  Unions of the chosen box with
+   the proposals beside the click that touch it are scored like any candidate, except that a
+   union's support is the mean over its pixels of the support of the part that brought each in (at
+   most the chosen box's; 0 where no part covers it); its contrast and centredness are its own (a
+   click at a walker's centre is near the centre of the walker, not of his trousers).  The search
+   is a beam over growth steps, not a greedy merge: the simulator's walker is five stacked bands,
+   and the union of the clicked band with any one neighbour scores lower than the band while the
+   whole figure scores higher.  No new threshold: the same score decides.
 4. **Fallback** (no candidate contains the click): a centre-surround search over click-centred
    boxes of 4 px to the frame size (steps of 2^(1/3), aspects 1:2, 1:1, 2:1) scored by the same
    Lab contrast normalised by the ring's colour variance; the best box is the start.
@@ -55,7 +57,8 @@ RING = 0.25  # contrast ring width, in box sizes (as the proposals' own objectne
 FALLBACK_MIN_SIDE_PX = 4.0
 FALLBACK_STEP = 2.0 ** (1.0 / 3.0)
 FALLBACK_ASPECTS = (0.5, 1.0, 2.0)  # w / h
-MAX_MERGES = 8  # a bound on the part merges per click (cost; each must raise the score)
+MAX_MERGES = 8  # a bound on the growth steps per click (cost)
+MERGE_BEAM = 4  # the unions kept per growth step (cost)
 
 
 @dataclass(frozen=True)
@@ -147,50 +150,66 @@ def _support(boxes: np.ndarray, pool: np.ndarray) -> np.ndarray:
 
 def merge_parts(image_bgr: np.ndarray, box: np.ndarray, score: float, support: float, proposals: np.ndarray,
                 x: float, y: float) -> tuple[np.ndarray, int]:
-    """Grow ``box`` by the proposals it touches while the union scores higher (the whole, not a part).
+    """The best-scoring union of ``box`` with the proposals around it (the whole, not a part).
 
-    A union ``u = box | p`` with a proposal ``p`` that touches or overlaps ``box``, is not inside it
-    and reaches more than a pixel beyond it (pixel quantisation, as the touch test: a union a pixel
-    larger is the same box) is scored like any candidate, with two changes: its support is
-    ``min(support(box), support(p))`` -- a whole made of two parts is found as often as the less
-    often found of them (``p``'s support: its near-duplicates among all the window proposals) -- and
-    it is multiplied by the union's *fill* ``(|box| + |p| - |box & p|) / |u|`` (1 when the parts
-    tile the union: a torso and the legs under it; small for two boxes at an angle, whose union is
-    mostly neither).  The union replaces ``box`` when its score is higher; repeated (head, body,
-    legs) until none is.
-    Returns the box and the number of merges."""
+    A whole is grown from ``box`` by parts: proposals beside the click (one that contains the click
+    was a candidate, and lost to ``box``) that touch or overlap the box, are not inside it and reach
+    more than a pixel beyond it (pixel quantisation, as the touch test).  A union is scored like a
+    candidate except for its support: each of its pixels takes the support of the part that brought
+    it in, at most ``box``'s (a whole is not found more often than the clicked part: a large ground
+    structure around a tiny target is found in more windows than the target), 0 where no part
+    covers it, and the union's support is their mean -- the part's when the parts tile the union (a
+    shirt band, the stripe above it, the shirt above that, the head and the trousers), less for boxes
+    at an angle, whose union is mostly neither.  The search is not greedy: a walker's shirt band
+    plus the stripe above it is less of an object than the band, the whole figure more, so each
+    step keeps the ``MERGE_BEAM`` best unions (each box once, by its best-scoring way), grown from
+    the previous step's, for up to ``MAX_MERGES`` steps; the best-scoring box seen (``box`` itself
+    included) is returned with the number of steps to it."""
     if not len(proposals):
         return box, 0
     parts = np.unique(proposals, axis=0)
-    psup = _support(parts, proposals)
+    psup = np.minimum(_support(parts, proposals), support)  # p's near-duplicates among all the proposals
+    keep = ~_contains(parts, x, y)
+    parts, psup = parts[keep], psup[keep]
+    if not len(parts):
+        return box, 0
     pa = parts[:, 2] * parts[:, 3]
-    merges = 0
-    for _ in range(MAX_MERGES):
-        ba = box[2] * box[3]
-        ix = np.clip(np.minimum(box[0] + box[2], parts[:, 0] + parts[:, 2]) - np.maximum(box[0], parts[:, 0]), 0, None)
-        iy = np.clip(np.minimum(box[1] + box[3], parts[:, 1] + parts[:, 3]) - np.maximum(box[1], parts[:, 1]), 0, None)
-        inter = ix * iy
-        # touching: the gap on each axis is at most 1 px
-        gx = np.maximum(box[0], parts[:, 0]) - np.minimum(box[0] + box[2], parts[:, 0] + parts[:, 2])
-        gy = np.maximum(box[1], parts[:, 1]) - np.minimum(box[1] + box[3], parts[:, 1] + parts[:, 3])
-        # ... and reaches more than a pixel beyond the box
-        adds = ((parts[:, 0] < box[0] - 1.0) | (parts[:, 1] < box[1] - 1.0)
-                | (parts[:, 0] + parts[:, 2] > box[0] + box[2] + 1.0) | (parts[:, 1] + parts[:, 3] > box[1] + box[3] + 1.0))
-        ok = (gx <= 1.0) & (gy <= 1.0) & adds & (inter < ba - 1e-6)
-        if not ok.any():
+    beam = [(box, support * box[2] * box[3])]  # a box, the sum over its pixels of their part's support
+    best, merges = box, 0
+    for step in range(1, MAX_MERGES + 1):
+        nxt_u, nxt_m, nxt_s = [], [], []
+        for bx, mass in beam:
+            ba = bx[2] * bx[3]
+            ix = np.clip(np.minimum(bx[0] + bx[2], parts[:, 0] + parts[:, 2]) - np.maximum(bx[0], parts[:, 0]), 0, None)
+            iy = np.clip(np.minimum(bx[1] + bx[3], parts[:, 1] + parts[:, 3]) - np.maximum(bx[1], parts[:, 1]), 0, None)
+            inter = ix * iy
+            # touching: the gap on each axis is at most 1 px; and reaching more than a pixel beyond the box
+            gx = np.maximum(bx[0], parts[:, 0]) - np.minimum(bx[0] + bx[2], parts[:, 0] + parts[:, 2])
+            gy = np.maximum(bx[1], parts[:, 1]) - np.minimum(bx[1] + bx[3], parts[:, 1] + parts[:, 3])
+            adds = ((parts[:, 0] < bx[0] - 1.0) | (parts[:, 1] < bx[1] - 1.0)
+                    | (parts[:, 0] + parts[:, 2] > bx[0] + bx[2] + 1.0) | (parts[:, 1] + parts[:, 3] > bx[1] + bx[3] + 1.0))
+            ok = (gx <= 1.0) & (gy <= 1.0) & adds & (inter < ba - 1e-6)
+            if not ok.any():
+                continue
+            p = parts[ok]
+            x0, y0 = np.minimum(bx[0], p[:, 0]), np.minimum(bx[1], p[:, 1])
+            x1, y1 = np.maximum(bx[0] + bx[2], p[:, 0] + p[:, 2]), np.maximum(bx[1] + bx[3], p[:, 1] + p[:, 3])
+            u = np.stack([x0, y0, x1 - x0, y1 - y0], axis=1)
+            umass = mass + psup[ok] * (pa[ok] - inter[ok])
+            us = umass / (u[:, 2] * u[:, 3]) * _lab_contrast(image_bgr, u) ** 0.25 * _centredness(u, x, y) ** 2
+            nxt_u.append(u)
+            nxt_m.append(umass)
+            nxt_s.append(us)
+        if not nxt_u:
             break
-        p = parts[ok]
-        x0, y0 = np.minimum(box[0], p[:, 0]), np.minimum(box[1], p[:, 1])
-        x1, y1 = np.maximum(box[0] + box[2], p[:, 0] + p[:, 2]), np.maximum(box[1] + box[3], p[:, 1] + p[:, 3])
-        u = np.stack([x0, y0, x1 - x0, y1 - y0], axis=1)
-        fill = (ba + pa[ok] - inter[ok]) / (u[:, 2] * u[:, 3])
-        us = np.minimum(support, psup[ok]) * fill * _lab_contrast(image_bgr, u) ** 0.25 * _centredness(u, x, y) ** 2
-        j = int(np.argmax(us))
-        if not us[j] > score:
-            break
-        box, score, support = u[j], float(us[j]), float(min(support, psup[ok][j]))
-        merges += 1
-    return box, merges
+        u, um, us = np.concatenate(nxt_u), np.concatenate(nxt_m), np.concatenate(nxt_s)
+        order = np.argsort(-us, kind="stable")
+        _, first = np.unique(np.round(u[order], 3), axis=0, return_index=True)  # a box's best-scoring way
+        first = order[np.sort(first)][:MERGE_BEAM]
+        beam = [(u[i], float(um[i])) for i in first]
+        if us[first[0]] > score:
+            best, score, merges = u[first[0]], float(us[first[0]]), step
+    return best, merges
 
 
 def fallback_box(image_bgr: np.ndarray, x: float, y: float) -> np.ndarray:
