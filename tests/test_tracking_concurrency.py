@@ -104,3 +104,40 @@ def test_release_during_the_pixel_work_drops_the_commit():
     th.join(15.0)
     assert tr.state == TrackState.IDLE  # the stale update did not resurrect the target
     assert out["est"].state == TrackState.IDLE
+
+
+def test_a_start_during_the_pixel_work_waits_for_it_and_the_decisions_have_no_threads():
+    """A start issued while an update's pixel work runs waits for that update (the pixel lock), then
+    holds: the old target's frame neither overwrites nor teaches the new one.  The decisions
+    (core.py, pixels.py, choice.py) are plain synchronous code: the wrapper (tracker.py) is the
+    one module with threads and locks."""
+    import inspect
+
+    from companion.messages import BoxPrompt
+    from companion.tracking import choice, core, pixels
+
+    for mod in (core, pixels, choice):
+        src = inspect.getsource(mod)
+        assert "import threading" not in src and "concurrent" not in src, mod.__name__
+    cfg = TrackerConfig(lambda_template=3.0, template_backend="ncc", template_carry=True)
+    release = threading.Event()
+    layer = SlowNcc(cfg, release)
+    tr = Tracker(cfg, None, refiner=layer)
+    box = np.array([[100, 100, 20, 30]], np.float32)
+    tr.start(_image(100, 100), Detections(0.0, 0, (320, 240), box, np.ones(1, np.float32)), PointPrompt(110, 115))
+    out = {}
+    moved = np.array([[104, 100, 20, 30]], np.float32)
+    th = threading.Thread(target=lambda: out.setdefault("est", tr.update(_image(104, 100), Detections(0.1, 1, (320, 240), moved, np.ones(1, np.float32)))))
+    th.start()
+    assert layer.started.wait(5.0)
+    starter = threading.Thread(target=lambda: out.setdefault("new", tr.start(None, None, BoxPrompt(np.array([200.0, 50.0, 20.0, 30.0])))))
+    starter.start()
+    time.sleep(0.2)
+    assert starter.is_alive() and th.is_alive()  # the start waits for the update in flight
+    release.set()
+    th.join(15.0)
+    starter.join(15.0)
+    assert not th.is_alive() and not starter.is_alive()
+    assert out["est"].state == TrackState.TRACKING and out["new"].state == TrackState.TRACKING
+    assert tr._pending_learn is None
+    np.testing.assert_array_equal(tr.predict(0.0, None).box_xywh_px, [200.0, 50.0, 20.0, 30.0])

@@ -1,5 +1,5 @@
 """The tracker's choice of this frame's box among the scored proposals (a mixin of
-:class:`companion.tracking.tracker.Tracker`, called under its state lock).
+:class:`companion.tracking.core.TrackerCore`).
 
 * :meth:`Choice._choose` -- the paper's rule (+ the template layer): the best box scoring the
   state's threshold (``accept_score_min`` while TRACKING, ``reacquire_score_min`` else), template-led
