@@ -50,13 +50,19 @@ class SlowNcc(NccTemplate):
                 return out
 
 
-def test_predict_runs_while_a_slow_template_update_is_in_progress():
+def _started_slow_tracker():
+    """A tracker with the slow template layer, started on a 20x30 box at (100, 100)."""
     cfg = TrackerConfig(lambda_template=3.0, template_backend="ncc", template_carry=True)
     release = threading.Event()
     layer = SlowNcc(cfg, release)
     tr = Tracker(cfg, None, refiner=layer)
     box = np.array([[100, 100, 20, 30]], np.float32)
     tr.start(_image(100, 100), Detections(0.0, 0, (320, 240), box, np.ones(1, np.float32)), PointPrompt(110, 115))
+    return tr, layer, release, box
+
+
+def test_predict_runs_while_a_slow_template_update_is_in_progress():
+    tr, layer, release, box = _started_slow_tracker()
     assert layer.ready and tr.state == TrackState.TRACKING
 
     moved = np.array([[104, 100, 20, 30]], np.float32)
@@ -89,12 +95,7 @@ def test_predict_runs_while_a_slow_template_update_is_in_progress():
 
 
 def test_release_during_the_pixel_work_drops_the_commit():
-    cfg = TrackerConfig(lambda_template=3.0, template_backend="ncc", template_carry=True)
-    release = threading.Event()
-    layer = SlowNcc(cfg, release)
-    tr = Tracker(cfg, None, refiner=layer)
-    box = np.array([[100, 100, 20, 30]], np.float32)
-    tr.start(_image(100, 100), Detections(0.0, 0, (320, 240), box, np.ones(1, np.float32)), PointPrompt(110, 115))
+    tr, layer, release, box = _started_slow_tracker()
     out = {}
     th = threading.Thread(target=lambda: out.setdefault("est", tr.update(_image(100, 100), Detections(0.1, 1, (320, 240), box, np.ones(1, np.float32)))))
     th.start()
@@ -119,12 +120,7 @@ def test_a_start_during_the_pixel_work_waits_for_it_and_the_decisions_have_no_th
     for mod in (core, pixels, choice):
         src = inspect.getsource(mod)
         assert "import threading" not in src and "concurrent" not in src, mod.__name__
-    cfg = TrackerConfig(lambda_template=3.0, template_backend="ncc", template_carry=True)
-    release = threading.Event()
-    layer = SlowNcc(cfg, release)
-    tr = Tracker(cfg, None, refiner=layer)
-    box = np.array([[100, 100, 20, 30]], np.float32)
-    tr.start(_image(100, 100), Detections(0.0, 0, (320, 240), box, np.ones(1, np.float32)), PointPrompt(110, 115))
+    tr, layer, release, box = _started_slow_tracker()
     out = {}
     moved = np.array([[104, 100, 20, 30]], np.float32)
     th = threading.Thread(target=lambda: out.setdefault("est", tr.update(_image(104, 100), Detections(0.1, 1, (320, 240), moved, np.ones(1, np.float32)))))

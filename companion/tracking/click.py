@@ -177,32 +177,10 @@ def merge_parts(image_bgr: np.ndarray, box: np.ndarray, score: float, support: f
     beam = [(box, support * box[2] * box[3])]  # a box, the sum over its pixels of their part's support
     best, merges = box, 0
     for step in range(1, MAX_MERGES + 1):
-        nxt_u, nxt_m, nxt_s = [], [], []
-        for bx, mass in beam:
-            ba = bx[2] * bx[3]
-            ix = np.clip(np.minimum(bx[0] + bx[2], parts[:, 0] + parts[:, 2]) - np.maximum(bx[0], parts[:, 0]), 0, None)
-            iy = np.clip(np.minimum(bx[1] + bx[3], parts[:, 1] + parts[:, 3]) - np.maximum(bx[1], parts[:, 1]), 0, None)
-            inter = ix * iy
-            # touching: the gap on each axis is at most 1 px; and reaching more than a pixel beyond the box
-            gx = np.maximum(bx[0], parts[:, 0]) - np.minimum(bx[0] + bx[2], parts[:, 0] + parts[:, 2])
-            gy = np.maximum(bx[1], parts[:, 1]) - np.minimum(bx[1] + bx[3], parts[:, 1] + parts[:, 3])
-            adds = ((parts[:, 0] < bx[0] - 1.0) | (parts[:, 1] < bx[1] - 1.0)
-                    | (parts[:, 0] + parts[:, 2] > bx[0] + bx[2] + 1.0) | (parts[:, 1] + parts[:, 3] > bx[1] + bx[3] + 1.0))
-            ok = (gx <= 1.0) & (gy <= 1.0) & adds & (inter < ba - 1e-6)
-            if not ok.any():
-                continue
-            p = parts[ok]
-            x0, y0 = np.minimum(bx[0], p[:, 0]), np.minimum(bx[1], p[:, 1])
-            x1, y1 = np.maximum(bx[0] + bx[2], p[:, 0] + p[:, 2]), np.maximum(bx[1] + bx[3], p[:, 1] + p[:, 3])
-            u = np.stack([x0, y0, x1 - x0, y1 - y0], axis=1)
-            umass = mass + psup[ok] * (pa[ok] - inter[ok])
-            us = umass / (u[:, 2] * u[:, 3]) * _lab_contrast(image_bgr, u) ** 0.25 * _centredness(u, x, y) ** 2
-            nxt_u.append(u)
-            nxt_m.append(umass)
-            nxt_s.append(us)
-        if not nxt_u:
+        grown = [g for g in (_grow(image_bgr, bx, mass, parts, psup, pa, x, y) for bx, mass in beam) if g is not None]
+        if not grown:
             break
-        u, um, us = np.concatenate(nxt_u), np.concatenate(nxt_m), np.concatenate(nxt_s)
+        u, um, us = (np.concatenate(c) for c in zip(*grown))
         order = np.argsort(-us, kind="stable")
         _, first = np.unique(np.round(u[order], 3), axis=0, return_index=True)  # a box's best-scoring way
         first = order[np.sort(first)][:MERGE_BEAM]
@@ -210,6 +188,31 @@ def merge_parts(image_bgr: np.ndarray, box: np.ndarray, score: float, support: f
         if us[first[0]] > score:
             best, score, merges = u[first[0]], float(us[first[0]]), step
     return best, merges
+
+
+def _grow(image_bgr, bx, mass, parts, psup, pa, x, y):
+    """One growth step of ``bx`` (its support mass ``mass``): the unions with the parts that touch
+    it, are not inside it and reach more than a pixel beyond it -> (unions, their masses, their
+    scores), or None when no part does."""
+    ba = bx[2] * bx[3]
+    ix = np.clip(np.minimum(bx[0] + bx[2], parts[:, 0] + parts[:, 2]) - np.maximum(bx[0], parts[:, 0]), 0, None)
+    iy = np.clip(np.minimum(bx[1] + bx[3], parts[:, 1] + parts[:, 3]) - np.maximum(bx[1], parts[:, 1]), 0, None)
+    inter = ix * iy
+    # touching: the gap on each axis is at most 1 px; and reaching more than a pixel beyond the box
+    gx = np.maximum(bx[0], parts[:, 0]) - np.minimum(bx[0] + bx[2], parts[:, 0] + parts[:, 2])
+    gy = np.maximum(bx[1], parts[:, 1]) - np.minimum(bx[1] + bx[3], parts[:, 1] + parts[:, 3])
+    adds = ((parts[:, 0] < bx[0] - 1.0) | (parts[:, 1] < bx[1] - 1.0)
+            | (parts[:, 0] + parts[:, 2] > bx[0] + bx[2] + 1.0) | (parts[:, 1] + parts[:, 3] > bx[1] + bx[3] + 1.0))
+    ok = (gx <= 1.0) & (gy <= 1.0) & adds & (inter < ba - 1e-6)
+    if not ok.any():
+        return None
+    p = parts[ok]
+    x0, y0 = np.minimum(bx[0], p[:, 0]), np.minimum(bx[1], p[:, 1])
+    x1, y1 = np.maximum(bx[0] + bx[2], p[:, 0] + p[:, 2]), np.maximum(bx[1] + bx[3], p[:, 1] + p[:, 3])
+    u = np.stack([x0, y0, x1 - x0, y1 - y0], axis=1)
+    umass = mass + psup[ok] * (pa[ok] - inter[ok])
+    us = umass / (u[:, 2] * u[:, 3]) * _lab_contrast(image_bgr, u) ** 0.25 * _centredness(u, x, y) ** 2
+    return u, umass, us
 
 
 def fallback_box(image_bgr: np.ndarray, x: float, y: float) -> np.ndarray:
