@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 
 from companion.io.flightlog import json_safe
-from companion.messages import Detections, PointPrompt, TargetEstimate, TrackerPrompt
+from companion.messages import Detections, TargetEstimate, TrackerPrompt
+from companion.tracking.tracker import start_call
 
 
 def _out(e: TargetEstimate) -> dict[str, Any]:
@@ -82,12 +83,8 @@ class RecordingTracker:
     def start(self, image_bgr, detections: Detections | None, prompt: TrackerPrompt) -> TargetEstimate:
         est = self.inner.start(image_bgr, detections, prompt)
         if not self._hooked:
-            if isinstance(prompt, PointPrompt):
-                self._on_call("select_point", est, detections=detections, x_px=prompt.x_px, y_px=prompt.y_px,
-                              img=image_bgr is not None)
-            else:
-                self._on_call("select_box", est, box_xywh_px=prompt.box_xywh_px, detections=detections,
-                              img=image_bgr is not None)
+            op, fields = start_call(prompt)
+            self._on_call(op, est, detections=detections, img=image_bgr is not None, **fields)
         return est
 
     def predict(self, t_s: float, gyro_frd_radps: np.ndarray | None) -> TargetEstimate:

@@ -51,6 +51,14 @@ from companion.tracking.click import click_start
 from companion.tracking.core import TrackerCore
 
 
+def start_call(prompt: TrackerPrompt) -> tuple[str, dict]:
+    """How a ``start`` is recorded: the op name and prompt fields of the face before ``start``
+    (``select_point`` x_px / y_px, ``select_box`` box_xywh_px), so recordings old and new replay alike."""
+    if isinstance(prompt, PointPrompt):
+        return "select_point", {"x_px": prompt.x_px, "y_px": prompt.y_px}
+    return "select_box", {"box_xywh_px": prompt.box_xywh_px}
+
+
 class Tracker(TrackerCore):
     """``Tracker(cfg: TrackerConfig, camera: PinholeCamera | None, refiner="auto", learned="auto")``.
 
@@ -111,12 +119,10 @@ class Tracker(TrackerCore):
                 gen = self._gen
                 if point:
                     est, box = self._select_point(detections, found)
-                    self._hook("select_point", est, detections=detections, x_px=prompt.x_px, y_px=prompt.y_px,
-                               img=image_bgr is not None)
                 else:
                     est, box = self._select_box(prompt.box_xywh_px, detections)
-                    self._hook("select_box", est, box_xywh_px=prompt.box_xywh_px, detections=detections,
-                               img=image_bgr is not None)
+                op, fields = start_call(prompt)
+                self._hook(op, est, detections=detections, img=image_bgr is not None, **fields)
             self._pending_learn = None
             self._start_layers(image_bgr, box if gen == self._gen else None)
             return est
