@@ -66,6 +66,16 @@ class BoxPrompt:
 TrackerPrompt = PointPrompt | BoxPrompt
 
 
+def start_call(prompt: TrackerPrompt) -> tuple[str, dict]:
+    """How a ``start`` is recorded: the op name and prompt fields of the face before ``start``
+    (``select_point`` x_px / y_px, ``select_box`` box_xywh_px), so recordings old and new replay
+    alike.  Here, not in tracking/: the recording tap must not import the tracker (filterpy, scipy:
+    1-3 s of imports a stop during start-up would wait for)."""
+    if isinstance(prompt, PointPrompt):
+        return "select_point", {"x_px": prompt.x_px, "y_px": prompt.y_px}
+    return "select_box", {"box_xywh_px": prompt.box_xywh_px}
+
+
 @dataclass(frozen=True, slots=True)
 class ImuSample:
     """Newest attitude + body rates (+ specific force when the link has it)."""

@@ -52,3 +52,31 @@ def test_bad_weights_exit_2(tmp_path, section, words):
     prof.write_text(section if section.startswith("extends") else 'extends = "indoor"\n' + section)
     r = run("--profile", str(prof), "--camera", str(tmp_path / "img"))
     assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_operator_start_imports_nothing_after_start_up(tmp_path):
+    """A stop after ``build_app`` counts against the app's 2 s budget; one during start-up ends the
+    process at once.  So everything the live view and the recorder start with is imported during
+    start-up: attaching and starting the operator afterwards imports no module (the recording tap
+    once pulled in the tracker -- filterpy, scipy -- and a 3 s import at a load of 10 overran the
+    budget, tests/test_stop_stress.py)."""
+    code = f"""
+import asyncio, sys
+from companion.commands.run import _import_operator
+from companion.config import load_profile
+from companion.pipeline import build_app
+attach = _import_operator()
+prof = load_profile("indoor").with_overrides({{"prompt.port": 0}})
+app = build_app(prof, camera=None, handle_signals=False)
+before = set(sys.modules)
+op = attach(app, prof, record_dir={str(tmp_path / "rec")!r})
+async def serve():
+    async with op:
+        pass
+asyncio.run(serve())
+print(sorted(set(sys.modules) - before))
+"""
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout

@@ -166,6 +166,21 @@ def run(args: argparse.Namespace) -> int:
     return code  # not reached
 
 
+def _import_operator():
+    """``attach_operator`` with every module the live view and the recorder start with (the server,
+    the recorder, the tracker tap) imported, or None when the operator package is missing.  Imported
+    during start-up: a stop then ends the process at once, while a stop after ``build_app`` counts
+    against the app's 2 s budget (a 3 s import at a load of 10 once overran it)."""
+    try:
+        from companion.operator import attach_operator
+        from companion.operator import recorder, server, tap  # noqa: F401  (attach_operator's lazy imports)
+        import cv2  # noqa: F401  (the live view's and the recorder's JPEG; no camera may have imported it)
+        import mcap.writer  # noqa: F401  (the recording's file)
+    except ImportError:
+        return None
+    return attach_operator
+
+
 def _start_and_fly(args: argparse.Namespace, stop: StopSignals) -> int:
     import asyncio
 
@@ -179,6 +194,7 @@ def _start_and_fly(args: argparse.Namespace, stop: StopSignals) -> int:
         return 2
     from companion.pipeline import StartupError, build_app
 
+    attach_operator = _import_operator()  # here, where a stop simply ends the process (not the app's budget)
     try:
         camera = open_camera_source(profile.camera.source if args.camera is None else args.camera, profile.camera)
         app = build_app(profile, camera=camera, prompt=args.prompt, connect_url=args.connect, handle_signals=False)
@@ -193,9 +209,7 @@ def _start_and_fly(args: argparse.Namespace, stop: StopSignals) -> int:
         stop.wake_loop(asyncio.get_running_loop())
         if args.no_operator and not (args.record or app.profile.record.enabled):
             return await app.run()
-        try:
-            from companion.operator import attach_operator
-        except ImportError:
+        if attach_operator is None:
             log.warning("operator package missing: no live view (--prompt still works)")
             return await app.run()
         try:

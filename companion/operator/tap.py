@@ -34,8 +34,7 @@ from typing import Any
 import numpy as np
 
 from companion.io.flightlog import json_safe
-from companion.messages import Detections, TargetEstimate, TrackerPrompt
-from companion.tracking.tracker import start_call
+from companion.messages import Detections, TargetEstimate, TrackerPrompt, start_call
 
 
 def _out(e: TargetEstimate) -> dict[str, Any]:

@@ -46,17 +46,9 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from companion.frames import PinholeCamera
-from companion.messages import BoxPrompt, Detections, PointPrompt, TargetEstimate, TrackerPrompt, TrackState
+from companion.messages import BoxPrompt, Detections, PointPrompt, TargetEstimate, TrackerPrompt, TrackState, start_call
 from companion.tracking.click import click_start
 from companion.tracking.core import TrackerCore
-
-
-def start_call(prompt: TrackerPrompt) -> tuple[str, dict]:
-    """How a ``start`` is recorded: the op name and prompt fields of the face before ``start``
-    (``select_point`` x_px / y_px, ``select_box`` box_xywh_px), so recordings old and new replay alike."""
-    if isinstance(prompt, PointPrompt):
-        return "select_point", {"x_px": prompt.x_px, "y_px": prompt.y_px}
-    return "select_box", {"box_xywh_px": prompt.box_xywh_px}
 
 
 class Tracker(TrackerCore):
