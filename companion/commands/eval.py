@@ -140,15 +140,39 @@ def build_specs(trackers: list[str], ablation: bool, cap: bool, base_weights=Non
     return specs
 
 
-def run(args: argparse.Namespace) -> int:
-    import numpy as np
+class _Refused(Exception):
+    """A bad argument or an unusable part, found before any sequence runs: one line, exit 2."""
 
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        base, inits, seqs = _inputs(args)
+        names = [t.strip() for t in args.trackers.split(",") if t.strip()]
+        notes = _notes(args, base, inits, seqs)
+        if "nanotrack" in names and not args.nanotrack_dir:
+            names.remove("nanotrack")
+            notes.append("nanotrack skipped: no --nanotrack-dir")
+        t = base.tracker
+        specs = build_specs(names, args.ablation, args.detector_cap, (t.lambda_iou, t.lambda_ekf, t.lambda_map), inits,
+                            learned=t.lambda_dcf > 0, colour=t.colour_ratio_min > 0)
+        peers, perception = _parts(args, base, specs)
+    except _Refused as e:
+        print(f"companion eval: {e}", file=sys.stderr)
+        return 2
+    for n in notes:
+        print(n, file=sys.stderr)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = _run_all(args, base, seqs, specs, peers, perception)
+    _write(args, out, seqs, results, notes)
+    print((out / "summary.md").read_text())
+    return 0
+
+
+def _inputs(args: argparse.Namespace):
+    """The profile (with ``--set``), the starts, the sequences (truncated, cut into TRE segments)."""
     from companion.config import ProfileError, load_profile
     from companion.eval.datasets import find_sequences
-    from companion.eval.peers import OpenCvPeer, PeerUnavailable
-    from companion.eval.plots import precision_plot, success_plot
-    from companion.eval.runner import CompanionAdapter, run_tracker_on_sequence, summarise
-    from companion.eval.summary import write_summary
 
     try:
         base = load_profile(args.profile)
@@ -159,74 +183,76 @@ def run(args: argparse.Namespace) -> int:
         if overrides:
             base = base.with_overrides(overrides)
     except (ProfileError, ValueError) as e:
-        print(f"companion eval: {e}", file=sys.stderr)
-        return 2
+        raise _Refused(e) from None
     try:
         seqs = find_sequences(args.dataset, args.sequences.split(",") if args.sequences else None)
     except FileNotFoundError as e:
-        print(f"companion eval: {e}", file=sys.stderr)
-        return 2
+        raise _Refused(e) from None
     if not seqs:
-        print(f"companion eval: no annotated sequences under {args.dataset}", file=sys.stderr)
-        return 2
+        raise _Refused(f"no annotated sequences under {args.dataset}")
     seqs = [s.truncated(args.max_frames) for s in seqs]
     if args.starts > 1:
         seqs = [seg for s in seqs for seg in s.starts(args.starts)]
-    names = [t.strip() for t in args.trackers.split(",") if t.strip()]
-    notes = [f"dataset {args.dataset}: {len(seqs)} sequences, {sum(len(s) for s in seqs)} frames"
-             + (f" ({args.starts} start frames per sequence, OTB TRE: rows NAME@FRAME)" if args.starts > 1 else ""),
-             f"profile {base.name} (perception backend {base.perception.backend})",
-             "real sequences carry no gyro: the companion EKF predicts without rate input"
-             + ("" if base.tracker.lambda_ekf_no_gyro is None else
-                f" and scores with lambda_ekf = tracker.lambda_ekf_no_gyro = {base.tracker.lambda_ekf_no_gyro:g}"
-                " (ablation rows: their own lambda_ekf)"),
-             "peers start from the first annotated box; companion " + " and ".join(
-                 {"box": "from it too (row companion)",
-                  "click": "from a click at its centre (row companion-click: its first box is the click start's)"}[i]
-                 for i in inits) + (f"; ablation rows: --init {inits[0]}" if args.ablation or args.detector_cap else ""),
-             "false_tracking: share of the scored frames reported as tracked with IoU < 0.1; lost_recall: of the frames "
-             "with IoU < 0.1 or no annotation (out of view), the share reported as coasting / lost (mean over the "
-             "sequences that have one)"]
-    if "nanotrack" in names and not args.nanotrack_dir:
-        names.remove("nanotrack")
-        notes.append("nanotrack skipped: no --nanotrack-dir")
-    t = base.tracker
-    specs = build_specs(names, args.ablation, args.detector_cap, (t.lambda_iou, t.lambda_ekf, t.lambda_map), inits,
-                        learned=t.lambda_dcf > 0, colour=t.colour_ratio_min > 0)
+    return base, inits, seqs
+
+
+def _notes(args: argparse.Namespace, base, inits: list[str], seqs) -> list[str]:
+    """What summary.md says about the protocol of this run."""
+    return [f"dataset {args.dataset}: {len(seqs)} sequences, {sum(len(s) for s in seqs)} frames"
+            + (f" ({args.starts} start frames per sequence, OTB TRE: rows NAME@FRAME)" if args.starts > 1 else ""),
+            f"profile {base.name} (perception backend {base.perception.backend})",
+            "real sequences carry no gyro: the companion EKF predicts without rate input"
+            + ("" if base.tracker.lambda_ekf_no_gyro is None else
+               f" and scores with lambda_ekf = tracker.lambda_ekf_no_gyro = {base.tracker.lambda_ekf_no_gyro:g}"
+               " (ablation rows: their own lambda_ekf)"),
+            "peers start from the first annotated box; companion " + " and ".join(
+                {"box": "from it too (row companion)",
+                 "click": "from a click at its centre (row companion-click: its first box is the click start's)"}[i]
+                for i in inits) + (f"; ablation rows: --init {inits[0]}" if args.ablation or args.detector_cap else ""),
+            "false_tracking: share of the scored frames reported as tracked with IoU < 0.1; lost_recall: of the frames "
+            "with IoU < 0.1 or no annotation (out of view), the share reported as coasting / lost (mean over the "
+            "sequences that have one)"]
+
+
+def _parts(args: argparse.Namespace, base, specs):
+    """The OpenCV peers by row label, and companion's perception (None when no companion row): each
+    built once before any sequence, so a missing peer or bad weights refuse the run at once."""
+    from companion.eval.peers import OpenCvPeer, PeerUnavailable
+
     peers = {}
     for sp in specs:
         if sp.kind != "companion":
             try:
                 peers[sp.label] = OpenCvPeer(sp.kind, args.nanotrack_dir)
             except PeerUnavailable as e:
-                print(f"companion eval: {e}", file=sys.stderr)
-                return 2
-    perception = None
-    if any(sp.kind == "companion" for sp in specs):
-        from companion.tracking.template import TemplateError, build_template_layer
+                raise _Refused(e) from None
+    if not any(sp.kind == "companion" for sp in specs):
+        return peers, None
+    from companion.tracking.template import TemplateError, build_template_layer
 
-        try:  # a bad template layer (nanotrack weights) is a start-up error, not one per sequence
-            for sp in specs:
-                if sp.kind == "companion":
-                    build_template_layer((base.with_overrides(sp.overrides) if sp.overrides else base).tracker)
-        except TemplateError as e:
-            print(f"companion eval: tracker template layer: {e}", file=sys.stderr)
-            return 2
-        from companion.perception import PerceptionError, build_perception
+    try:  # a bad template layer (nanotrack weights) is a start-up error, not one per sequence
+        for sp in specs:
+            if sp.kind == "companion":
+                build_template_layer((base.with_overrides(sp.overrides) if sp.overrides else base).tracker)
+    except TemplateError as e:
+        raise _Refused(f"tracker template layer: {e}") from None
+    from companion.perception import PerceptionError, build_perception
 
-        try:
-            perception = build_perception(base)
-        except PerceptionError as e:
-            print(f"companion eval: perception: {e}", file=sys.stderr)
-            return 2
-        if getattr(perception, "detector", None) is not None:
-            from companion.eval.runner import CachingDetector
+    try:
+        perception = build_perception(base)
+    except PerceptionError as e:
+        raise _Refused(f"perception: {e}") from None
+    if getattr(perception, "detector", None) is not None:
+        from companion.eval.runner import CachingDetector
 
-            perception.detector = CachingDetector(perception.detector)
-    for n in notes:
-        print(n, file=sys.stderr)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+        perception.detector = CachingDetector(perception.detector)
+    return peers, perception
+
+
+def _run_all(args: argparse.Namespace, base, seqs, specs, peers, perception) -> dict[str, dict]:
+    """Every row on every sequence, on the same decoded frames: {sequence: {row label: result}}."""
+    from companion.eval.runner import CompanionAdapter, run_tracker_on_sequence
+
     bar = _Bar(sum(len(s) for s in seqs) * len(specs), args.no_progress)
     results: dict[str, dict] = {}
     try:
@@ -251,6 +277,15 @@ def run(args: argparse.Namespace) -> int:
             del images
     finally:
         bar.close()
+    return results
+
+
+def _write(args: argparse.Namespace, out: Path, seqs, results: dict[str, dict], notes: list[str]) -> None:
+    """metrics.json, summary.md, the success and precision plots (and the renders with --render)."""
+    from companion.eval.plots import precision_plot, success_plot
+    from companion.eval.runner import summarise
+    from companion.eval.summary import write_summary
+
     summary = summarise(results)
     summary["notes"] = notes
     summary["command"] = " ".join(sys.argv)
@@ -264,5 +299,3 @@ def run(args: argparse.Namespace) -> int:
         (out / "render").mkdir(exist_ok=True)
         for seq in seqs:
             render_sequence(seq, results[seq.name], out / "render" / f"{seq.name}.mp4", fps=seq.fps)
-    print((out / "summary.md").read_text())
-    return 0
