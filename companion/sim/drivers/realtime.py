@@ -94,12 +94,7 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
     mav_port, frame_port = free_port(), free_port(socket.SOCK_STREAM)
     prof = sim_profile(base, perception=perception, width=width, height=height,
                        link_url=f"udpin://127.0.0.1:{mav_port}", camera_source=f"sim://127.0.0.1:{frame_port}")
-    prof_path = out / "profile.toml"
-    prof_path.write_text(profile_to_toml(prof), encoding="utf-8")
-    px4_log, truth_log = out / "px4.jsonl", out / "truth.jsonl"
-    for p in (px4_log, truth_log, out / "track.mp4"):
-        if p.exists():
-            p.unlink()
+    prof_path, px4_log, truth_log = _fresh_outputs(out, profile_to_toml(prof))
     rec = FlightRecord()
     vid = Video(out / "track.mp4", prof.sim.camera_rate_hz) if video else None
     obs = Observer(rec, vid, MONOTONIC)
@@ -116,17 +111,14 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
          f"camera {prof.camera.width_px}x{prof.camera.height_px} rendered at {prof.sim.camera_rate_hz:g} Hz "
          f"(sim.camera_rate_hz: below the camera's 60 Hz, as the renderer and the app share 2 cores here), "
          f"flight {duration_s:g} s after OFFBOARD; render mode {render}")
-    env = dict(os.environ)
     cmd = [sys.executable, "-m", "companion.sim.drivers.peer", "--parent-pid", str(os.getpid()),
            "--scenario", scenario, "--seed", str(seed),
            "--profile", str(prof_path), "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--log", str(px4_log),
            "--frame-port", str(frame_port), "--truth-log", str(truth_log), "--render", render]
     peer_err = open(out / "peer.log", "w", encoding="utf-8")
-    peer = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=peer_err, text=True, env=env)
-    result = {"app_end_state": "?"}
-
+    peer = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=peer_err, text=True, env=dict(os.environ))
     tail = _Tail(truth_log)
-    peer_gone: list = []
+    end_state = ["?"]
 
     async def main() -> None:
         async with op:
@@ -134,63 +126,13 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
                 echo(f"  live view: {op.server.url}")
             if record_dir:
                 echo(f"  recording to {record_dir}")
-            await _fly()
-
-    async def _fly() -> None:
-        run_task = asyncio.ensure_future(app.run())
-        t_last = 0.0
-        stop_at = None
-        while not run_task.done():
-            await asyncio.sleep(0.05)
-            now = time.monotonic()
-            if peer.poll() is not None and not peer_gone:
-                peer_gone.append(peer.returncode)
-                echo(f"  the simulator peer exited (code {peer.returncode}); its log {out / 'peer.log'} ends:")
-                try:
-                    for line in (out / "peer.log").read_text(encoding="utf-8").splitlines()[-8:]:
-                        echo(f"    {line}")
-                except OSError:
-                    pass
-                app.request_stop("simulator peer exited")
-            prompter.poll(now, app)
-            if rec.engaged_t_s is not None and stop_at is None:
-                stop_at = rec.engaged_t_s + duration_s
-            if stop_at is not None and now >= stop_at and rec.end_t_s is None:
-                rec.end_t_s = now  # the flight window ends here, before the hand-back
-                app.request_stop("simulated flight complete")
-            if stop_at is None and now - t_wall0 > engage_timeout_s:
-                app.request_stop(f"no OFFBOARD within {engage_timeout_s:g} s")
-            if now - t_last >= 1.0:
-                t_last = now
-                snap = app.snapshot()
-                tt = f"t={now - rec.engaged_t_s:5.1f}s" if rec.engaged_t_s else f"start {now - t_wall0:4.1f}s"
-                tr = tail.poll()
-                phys = ""
-                if tr is not None:
-                    d = float(np.linalg.norm(np.subtract(tr["pos"], tr["target_pos"])))
-                    phys = (f"dist {d:5.1f} m alt {-tr['pos'][2]:4.1f} m speed {np.linalg.norm(tr['vel']):4.1f} m/s"
-                            + (" CRASHED" if tr["crashed"] else ""))
-                echo(f"  {tt} {snap.flight_state:<18} track {snap.track_state:<8} mode {snap.flight_mode:<9} "
-                     f"frames {len(rec.processed):5d} {phys}")
-        if rec.end_t_s is None:
-            rec.end_t_s = time.monotonic()
-        result["app_end_state"] = f"{app.state.value}: {app.last_reason}"
-        try:
-            rec.frames_dropped = int(getattr(app.camera, "dropped", 0))
-        except Exception:
-            pass
-        await run_task
+            end_state[0] = await _fly(app, peer, prompter, rec, tail, out / "peer.log", duration_s=duration_s,
+                                      t_wall0=t_wall0, engage_timeout_s=engage_timeout_s, echo=echo)
 
     try:
         asyncio.run(main())
     finally:
-        if peer.poll() is None:
-            peer.terminate()
-            try:
-                peer.wait(5)
-            except subprocess.TimeoutExpired:
-                peer.kill()
-                peer.wait(5)
+        _stop_peer(peer)
         peer_err.close()
         if vid is not None:
             vid.close()
@@ -204,4 +146,85 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
              "video_skipped": vid.skipped if vid else 0, "counters": app.counters.as_dict()}
     return write_outputs(out, scenario=scenario, profile_name=profile_name, seed=seed, perception=perception,
                          prof=prof, rec=rec, wall_time_s=time.monotonic() - t_wall0,
-                         app_end_state=result["app_end_state"], extra=extra, echo=echo)
+                         app_end_state=end_state[0], extra=extra, echo=echo)
+
+
+def _fresh_outputs(out: Path, profile_toml: str) -> tuple[Path, Path, Path]:
+    """DIR/profile.toml written (the peer reads it), an earlier flight's logs and video removed."""
+    prof_path = out / "profile.toml"
+    prof_path.write_text(profile_toml, encoding="utf-8")
+    px4_log, truth_log = out / "px4.jsonl", out / "truth.jsonl"
+    for p in (px4_log, truth_log, out / "track.mp4"):
+        if p.exists():
+            p.unlink()
+    return prof_path, px4_log, truth_log
+
+
+def _echo_peer_exit(code: int, log_path: Path, echo) -> None:
+    echo(f"  the simulator peer exited (code {code}); its log {log_path} ends:")
+    try:
+        for line in log_path.read_text(encoding="utf-8").splitlines()[-8:]:
+            echo(f"    {line}")
+    except OSError:
+        pass
+
+
+def _progress_line(t_s: float, engaged: bool, snap, n_frames: int, truth: dict | None) -> str:
+    """The once-a-second line: flight time (or start-up time), the app's states, the truth's range."""
+    tt = f"t={t_s:5.1f}s" if engaged else f"start {t_s:4.1f}s"
+    phys = ""
+    if truth is not None:
+        d = float(np.linalg.norm(np.subtract(truth["pos"], truth["target_pos"])))
+        phys = (f"dist {d:5.1f} m alt {-truth['pos'][2]:4.1f} m speed {np.linalg.norm(truth['vel']):4.1f} m/s"
+                + (" CRASHED" if truth["crashed"] else ""))
+    return (f"  {tt} {snap.flight_state:<18} track {snap.track_state:<8} mode {snap.flight_mode:<9} "
+            f"frames {n_frames:5d} {phys}")
+
+
+def _stop_peer(peer: subprocess.Popen) -> None:
+    if peer.poll() is None:
+        peer.terminate()
+        try:
+            peer.wait(5)
+        except subprocess.TimeoutExpired:
+            peer.kill()
+            peer.wait(5)
+
+
+async def _fly(app, peer: subprocess.Popen, prompter, rec: FlightRecord, tail: _Tail, peer_log: Path, *,
+               duration_s: float, t_wall0: float, engage_timeout_s: float, echo) -> str:
+    """Run the app until it stops: the click when the target is in view, the flight window of
+    ``duration_s`` from the first OFFBOARD engagement, a stop when the peer dies or nothing engages,
+    a progress line a second.  Returns the app's end state and reason."""
+    run_task = asyncio.ensure_future(app.run())
+    t_last = 0.0
+    stop_at = None
+    peer_gone = False
+    while not run_task.done():
+        await asyncio.sleep(0.05)
+        now = time.monotonic()
+        if peer.poll() is not None and not peer_gone:
+            peer_gone = True
+            _echo_peer_exit(peer.returncode, peer_log, echo)
+            app.request_stop("simulator peer exited")
+        prompter.poll(now, app)
+        if rec.engaged_t_s is not None and stop_at is None:
+            stop_at = rec.engaged_t_s + duration_s
+        if stop_at is not None and now >= stop_at and rec.end_t_s is None:
+            rec.end_t_s = now  # the flight window ends here, before the hand-back
+            app.request_stop("simulated flight complete")
+        if stop_at is None and now - t_wall0 > engage_timeout_s:
+            app.request_stop(f"no OFFBOARD within {engage_timeout_s:g} s")
+        if now - t_last >= 1.0:
+            t_last = now
+            echo(_progress_line(now - (rec.engaged_t_s or t_wall0), rec.engaged_t_s is not None, app.snapshot(),
+                                len(rec.processed), tail.poll()))
+    if rec.end_t_s is None:
+        rec.end_t_s = time.monotonic()
+    end_state = f"{app.state.value}: {app.last_reason}"
+    try:
+        rec.frames_dropped = int(getattr(app.camera, "dropped", 0))
+    except Exception:
+        pass
+    await run_task
+    return end_state
