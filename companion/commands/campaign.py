@@ -152,80 +152,110 @@ def _check(args) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
     import time
     from pathlib import Path
 
-    from companion.commands.sim import parse_sets
-    from companion.config import ProfileError, load_profile
-    from companion.sim.campaign import flight_dir_name, parse_scenarios, parse_seeds, summarize, summary_markdown
-    from companion.sim.world.scenarios import SCENARIOS, default_profile
-
-    why = _check(args)
     try:
-        scenarios = parse_scenarios(args.scenarios, SCENARIOS)
-        seeds = parse_seeds(args.seeds)
-        overrides = parse_sets(args.set) or None
+        scenarios, overrides = _plan(args)
     except ValueError as e:
-        why = str(e)
-    if why:
-        print(f"companion campaign: {why}", file=sys.stderr)
+        print(f"companion campaign: {e}", file=sys.stderr)
         return 2
-    try:  # a bad profile or override is one error line now, not one per flight
-        for name in {args.profile or default_profile(s) for s in scenarios}:
-            prof = load_profile(name)
-            if overrides:
-                prof.with_overrides(overrides)
-    except ProfileError as e:
-        print("\n".join(e.lines()), file=sys.stderr)
+    except _BadProfile as e:
+        print(str(e), file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [{"scenario": sc, "seed": sd, "profile": args.profile or default_profile(sc), "clock": args.clock,
-             "perception": args.perception, "out_dir": str(out / flight_dir_name(sc, sd)),
-             "duration_s": args.duration, "video": args.video, "width": args.width, "height": args.height,
-             "latency": args.latency, "overrides": overrides} for sc in scenarios for sd in seeds]
+    jobs = _jobs(args, scenarios, overrides, out)
     if args.jobs is None:
         args.jobs = default_jobs(len(jobs), args.clock, args.latency)
     order = {(j["scenario"], j["seed"]): i for i, j in enumerate(jobs)}
     runs: list[dict] = []
     wall0 = time.perf_counter()
-
-    def save() -> dict:
-        runs.sort(key=lambda r: order[(r["scenario"], r["seed"])])
-        summary = summarize(runs)
-        tmp = out / "campaign.json.tmp"
-        tmp.write_text(json.dumps({"runs": runs, "summary": summary}, indent=1) + "\n", encoding="utf-8")
-        tmp.replace(out / "campaign.json")
-        return summary
-
     print(f"companion campaign: {len(jobs)} flights ({', '.join(scenarios)} x seeds {args.seeds}), {args.clock}, "
           f"perception {args.perception}, {args.jobs} at once -> {out}", flush=True)
     progress = _Progress(len(jobs))
     interrupted = False
     try:
-        _fly_all(jobs, args.jobs, lambda e: (runs.append(e), save(), progress.done(e)))
+        _fly_all(jobs, args.jobs, lambda e: (runs.append(e), _save(out, runs, order), progress.done(e)))
     except KeyboardInterrupt:
         interrupted = True
     finally:
         progress.close()
-    summary = save()
-    header = {"command": _command_line(args), "clock": args.clock, "perception": args.perception,
-              "profile": args.profile or "each scenario's own", "seeds": args.seeds,
-              "flights": f"{len(runs)} of {len(jobs)}", "wall_time_s": round(time.perf_counter() - wall0, 1)}
-    commit = next((r["report"].get("git_commit") for r in runs if r.get("report")), None)
-    if commit:
-        header["git_commit"] = commit
-    md = summary_markdown(summary, runs, header)
-    (out / "summary.md").write_text(md, encoding="utf-8")
-    _plots(out, runs, f"{args.clock}, {args.perception}")
-    from companion.sim.campaign import summary_table
-
-    print(summary_table(summary))
-    print(f"campaign: {out}/campaign.json, {out}/summary.md, {out}/plot-*.png")
+    summary = _save(out, runs, order)
+    _write_summary(args, out, runs, summary, n_jobs=len(jobs), wall_s=time.perf_counter() - wall0)
     if interrupted:
         return 130
     return 1 if any("error" in r for r in runs) else 0
+
+
+class _BadProfile(Exception):
+    """A profile or ``--set`` that does not load: its error lines, printed once (not once a flight)."""
+
+
+def _plan(args: argparse.Namespace) -> tuple[list[str], dict | None]:
+    """The scenarios and the overrides, every profile the flights will use loaded once.  Raises
+    ValueError (a bad argument) or _BadProfile."""
+    from companion.commands.sim import parse_sets
+    from companion.config import ProfileError, load_profile
+    from companion.sim.campaign import parse_scenarios, parse_seeds
+    from companion.sim.world.scenarios import SCENARIOS, default_profile
+
+    why = _check(args)
+    if why:
+        raise ValueError(why)
+    scenarios = parse_scenarios(args.scenarios, SCENARIOS)
+    parse_seeds(args.seeds)
+    overrides = parse_sets(args.set) or None
+    try:
+        for name in {args.profile or default_profile(s) for s in scenarios}:
+            prof = load_profile(name)
+            if overrides:
+                prof.with_overrides(overrides)
+    except ProfileError as e:
+        raise _BadProfile("\n".join(e.lines())) from None
+    return scenarios, overrides
+
+
+def _jobs(args: argparse.Namespace, scenarios: list[str], overrides: dict | None, out) -> list[dict]:
+    """One :func:`fly_one` job per scenario x seed, in the order the report lists them."""
+    from companion.sim.campaign import flight_dir_name, parse_seeds
+    from companion.sim.world.scenarios import default_profile
+
+    return [{"scenario": sc, "seed": sd, "profile": args.profile or default_profile(sc), "clock": args.clock,
+             "perception": args.perception, "out_dir": str(out / flight_dir_name(sc, sd)),
+             "duration_s": args.duration, "video": args.video, "width": args.width, "height": args.height,
+             "latency": args.latency, "overrides": overrides} for sc in scenarios for sd in parse_seeds(args.seeds)]
+
+
+def _save(out, runs: list[dict], order: dict) -> dict:
+    """campaign.json rewritten (atomically) with the flights so far, in plan order; returns the summary."""
+    import json
+
+    from companion.sim.campaign import summarize
+
+    runs.sort(key=lambda r: order[(r["scenario"], r["seed"])])
+    summary = summarize(runs)
+    tmp = out / "campaign.json.tmp"
+    tmp.write_text(json.dumps({"runs": runs, "summary": summary}, indent=1) + "\n", encoding="utf-8")
+    tmp.replace(out / "campaign.json")
+    return summary
+
+
+def _write_summary(args: argparse.Namespace, out, runs: list[dict], summary: dict, *, n_jobs: int,
+                   wall_s: float) -> None:
+    """summary.md, the plots, and the table on stdout."""
+    from companion.sim.campaign import summary_markdown, summary_table
+
+    header = {"command": _command_line(args), "clock": args.clock, "perception": args.perception,
+              "profile": args.profile or "each scenario's own", "seeds": args.seeds,
+              "flights": f"{len(runs)} of {n_jobs}", "wall_time_s": round(wall_s, 1)}
+    commit = next((r["report"].get("git_commit") for r in runs if r.get("report")), None)
+    if commit:
+        header["git_commit"] = commit
+    (out / "summary.md").write_text(summary_markdown(summary, runs, header), encoding="utf-8")
+    _plots(out, runs, f"{args.clock}, {args.perception}")
+    print(summary_table(summary))
+    print(f"campaign: {out}/campaign.json, {out}/summary.md, {out}/plot-*.png")
 
 
 def _fly_all(jobs: list[dict], n_workers: int, on_done) -> None:
