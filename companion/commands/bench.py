@@ -205,19 +205,14 @@ def _time(fn, seconds: float, min_runs: int = 3) -> dict:
 def _one(name: str, args) -> dict:
     import resource
 
-    import numpy as np
     import torch
 
     from companion.config import load_profile
     from companion.messages import Frame
-    from companion.perception import build_perception
-    from companion.perception.base import DetectorPerception, box_centres, features_at
-
     from companion.runtime import configure_runtime
 
     prof = load_profile(args.profile)
-    p = prof.perception
-    threads = args.threads or p.threads  # --threads wins, else the profile's perception.threads
+    threads = args.threads or prof.perception.threads  # --threads wins, else the profile's perception.threads
     if threads > 0:
         prof = prof.with_overrides({"perception.threads": threads})
     runtime = configure_runtime(threads)  # what the product applies (build_perception does the same)
@@ -225,40 +220,7 @@ def _one(name: str, args) -> dict:
     res: dict = {"backend": name, "image": img_desc, "frame_wh": [960, 544], "torch_threads": torch.get_num_threads(),
                  "runtime": runtime}
     t0 = time.perf_counter()
-    if name == "embedded":
-        perc = build_perception(prof.with_overrides({"perception.backend": "embedded"}))
-        res["feature_input_wh"] = list(perc.detector.feature_input_wh)
-        res["proposal_long_side_px"] = perc.detector.proposal_long_side_px
-        res["backbone_runtime"] = perc.detector.backbone_runtime
-    elif name.startswith("fastsam-"):
-        from companion.perception.fastsam import FastSamDetector
-
-        det = FastSamDetector.random(name[-1], input_wh=(p.input_width_px, p.input_height_px),
-                                     score_threshold=p.score_threshold, iou_threshold=p.nms_iou_threshold,
-                                     max_detections=p.max_detections)
-        perc = DetectorPerception(det, p.max_detections, True)
-        res["input_wh"] = list(det.input_wh)
-    elif name.startswith("onnx-"):
-        import importlib.util
-        from pathlib import Path
-
-        from companion.perception.onnx_backend import OnnxDetector
-        from companion.perception.yolov8 import YoloV8Seg
-
-        tool = Path(__file__).resolve().parents[2] / "tools" / "export_detector.py"
-        spec = importlib.util.spec_from_file_location("export_detector", tool)
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        tmp = tempfile.mkdtemp(prefix="bench-onnx-")
-        torch.manual_seed(0)
-        rep = mod.export(YoloV8Seg(name[-1], 1), Path(tmp), name, (p.input_width_px, p.input_height_px))
-        det = OnnxDetector(rep["onnx"], device=p.device, score_threshold=p.score_threshold,
-                           iou_threshold=p.nms_iou_threshold, max_detections=p.max_detections, threads=threads)
-        perc = DetectorPerception(det, p.max_detections, True)
-        res["providers"] = det.providers
-        res["input_wh"] = list(det.input_wh)
-    else:
-        raise SystemExit(f"unknown backend {name!r}")
+    perc = _build_backend(name, prof, threads, res)
     res["build_s"] = round(time.perf_counter() - t0, 2)
     frame = Frame(t_s=0.0, seq=0, image_bgr=img)
     last = {}
@@ -274,45 +236,111 @@ def _one(name: str, args) -> dict:
     res["batch2_fps"] = round(1000.0 / res["batch2_masked_refeed"]["median_ms"], 1)
     if name == "embedded":
         res["tracking_loop"] = _tracking_loop(prof, perc, args.seconds)
-        # side by side in the same process: the pre-tracking-path re-feed (the whole masked frame
-        # stacked with the live one, full-frame proposals on every frame); tools/bench_embedded_tracking.py
-        # interleaves the two for steadier ratios
-        res["tracking_path"] = {k: getattr(p, k) for k in ("masked_crop", "masked_crop_margin_px", "full_search_every",
-                                                           "live_region")}
-        legacy = build_perception(prof.with_overrides({"perception.backend": "embedded", "perception.masked_crop": False,
-                                                       "perception.full_search_every": 1, "perception.live_region": False}))
-        res["legacy_batch2_whole_masked_frame"] = _time(lambda: legacy.process(frame, mask_box), args.seconds)
-        res["batch2_over_legacy_median"] = round(res["batch2_masked_refeed"]["median_ms"]
-                                                 / res["legacy_batch2_whole_masked_frame"]["median_ms"], 3)
-        legacy.detector.close()
+        res.update(_legacy_refeed(prof, frame, mask_box, res["batch2_masked_refeed"], args.seconds))
     res["detections_batch1"] = len(last["d"])
     res["detections_batch2"] = len(last["d2"])
     if hasattr(perc, "detector"):
-        det = perc.detector
-        raws = det.detect([img])
-        fm = raws[0].maps
-        res["feature_dim"] = fm.dim
-        pts = box_centres(np.asarray(raws[0].boxes_xywh_px).reshape(-1, 4))
-        pts = np.resize(pts, (300, 2)) if len(pts) else np.zeros((300, 2), np.float32) + 100
-        res["features_at_30_boxes"] = _time(lambda: features_at(fm, pts[:30]), min(args.seconds, 1.0))
-        res["features_at_300_boxes"] = _time(lambda: features_at(fm, pts), min(args.seconds, 1.0))
-        if name == "embedded":
-            import cv2  # noqa: F401
-
-            crop, origin = det.masked_crop_of(det._small(img), mask_box, (img.shape[1], img.shape[0]))
-            res["masked_crop_wh"] = [int(crop.shape[1]), int(crop.shape[0])]
-            res["embedded_parts"] = {
-                "proposals_full_frame": _time(lambda: det._propose(img, None), min(args.seconds, 2.0)),
-                "proposals_gated_with_window": _time(lambda: det._propose(img, mask_box), min(args.seconds, 2.0)),
-                "proposals_gate_region_with_window": _time(lambda: det._propose(img, mask_box, False),
-                                                           min(args.seconds, 2.0)),
-                "backbone_masked_crop": _time(lambda: det._forward(crop[None], det.crop_replicate_sides(crop, origin)),
-                                              min(args.seconds, 2.0)),
-                "backbone_batch1": _time(lambda: det.maps_for([img]), min(args.seconds, 2.0)),
-                "backbone_batch2": _time(lambda: det.maps_for([img, img]), min(args.seconds, 2.0)),
-            }
+        res.update(_detector_parts(perc.detector, img, mask_box, args.seconds, embedded=name == "embedded"))
     res["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
     return res
+
+
+def _build_backend(name: str, prof, threads: int, res: dict):
+    """The perception stage named by ``--backends`` (weights made here: random FastSAM, an exported
+    ONNX), its build facts added to ``res``."""
+    from companion.perception import build_perception
+    from companion.perception.base import DetectorPerception
+
+    p = prof.perception
+    if name == "embedded":
+        perc = build_perception(prof.with_overrides({"perception.backend": "embedded"}))
+        res["feature_input_wh"] = list(perc.detector.feature_input_wh)
+        res["proposal_long_side_px"] = perc.detector.proposal_long_side_px
+        res["backbone_runtime"] = perc.detector.backbone_runtime
+        return perc
+    if name.startswith("fastsam-"):
+        from companion.perception.fastsam import FastSamDetector
+
+        det = FastSamDetector.random(name[-1], input_wh=(p.input_width_px, p.input_height_px),
+                                     score_threshold=p.score_threshold, iou_threshold=p.nms_iou_threshold,
+                                     max_detections=p.max_detections)
+        res["input_wh"] = list(det.input_wh)
+        return DetectorPerception(det, p.max_detections, True)
+    if name.startswith("onnx-"):
+        det = _exported_onnx(name, p, threads)
+        res["providers"] = det.providers
+        res["input_wh"] = list(det.input_wh)
+        return DetectorPerception(det, p.max_detections, True)
+    raise SystemExit(f"unknown backend {name!r}")
+
+
+def _exported_onnx(name: str, p, threads: int):
+    """A random YOLOv8-seg exported by tools/export_detector.py into a temporary folder, loaded."""
+    import importlib.util
+    from pathlib import Path
+
+    import torch
+
+    from companion.perception.onnx_backend import OnnxDetector
+    from companion.perception.yolov8 import YoloV8Seg
+
+    tool = Path(__file__).resolve().parents[2] / "tools" / "export_detector.py"
+    spec = importlib.util.spec_from_file_location("export_detector", tool)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    tmp = tempfile.mkdtemp(prefix="bench-onnx-")
+    torch.manual_seed(0)
+    rep = mod.export(YoloV8Seg(name[-1], 1), Path(tmp), name, (p.input_width_px, p.input_height_px))
+    return OnnxDetector(rep["onnx"], device=p.device, score_threshold=p.score_threshold,
+                        iou_threshold=p.nms_iou_threshold, max_detections=p.max_detections, threads=threads)
+
+
+def _legacy_refeed(prof, frame, mask_box, batch2: dict, seconds: float) -> dict:
+    """Side by side in the same process: the pre-tracking-path re-feed (the whole masked frame
+    stacked with the live one, full-frame proposals on every frame); tools/bench_embedded_tracking.py
+    interleaves the two for steadier ratios."""
+    from companion.perception import build_perception
+
+    p = prof.perception
+    out = {"tracking_path": {k: getattr(p, k) for k in ("masked_crop", "masked_crop_margin_px", "full_search_every",
+                                                         "live_region")}}
+    legacy = build_perception(prof.with_overrides({"perception.backend": "embedded", "perception.masked_crop": False,
+                                                   "perception.full_search_every": 1, "perception.live_region": False}))
+    out["legacy_batch2_whole_masked_frame"] = _time(lambda: legacy.process(frame, mask_box), seconds)
+    out["batch2_over_legacy_median"] = round(batch2["median_ms"] / out["legacy_batch2_whole_masked_frame"]["median_ms"], 3)
+    legacy.detector.close()
+    return out
+
+
+def _detector_parts(det, img, mask_box, seconds: float, *, embedded: bool) -> dict:
+    """The detector's parts timed alone: feature sampling at 30 / 300 boxes, and (embedded) the
+    proposals and the backbone."""
+    import numpy as np
+
+    from companion.perception.base import box_centres, features_at
+
+    out: dict = {}
+    raws = det.detect([img])
+    fm = raws[0].maps
+    out["feature_dim"] = fm.dim
+    pts = box_centres(np.asarray(raws[0].boxes_xywh_px).reshape(-1, 4))
+    pts = np.resize(pts, (300, 2)) if len(pts) else np.zeros((300, 2), np.float32) + 100
+    out["features_at_30_boxes"] = _time(lambda: features_at(fm, pts[:30]), min(seconds, 1.0))
+    out["features_at_300_boxes"] = _time(lambda: features_at(fm, pts), min(seconds, 1.0))
+    if embedded:
+        crop, origin = det.masked_crop_of(det._small(img), mask_box, (img.shape[1], img.shape[0]))
+        out["masked_crop_wh"] = [int(crop.shape[1]), int(crop.shape[0])]
+        t = min(seconds, 2.0)
+        out["embedded_parts"] = {
+            "proposals_full_frame": _time(lambda: det._propose(img, None), t),
+            "proposals_gated_with_window": _time(lambda: det._propose(img, mask_box), t),
+            "proposals_gate_region_with_window": _time(lambda: det._propose(img, mask_box, False), t),
+            "backbone_masked_crop": _time(lambda: det._forward(crop[None], det.crop_replicate_sides(crop, origin)), t),
+            "backbone_batch1": _time(lambda: det.maps_for([img]), t),
+            "backbone_batch2": _time(lambda: det.maps_for([img, img]), t),
+        }
+    return out
+
 
 
 def run(args: argparse.Namespace) -> int:
