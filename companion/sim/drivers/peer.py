@@ -40,9 +40,7 @@ def render_main(cfg: dict, shared, stop, port_q, parent_pid: int) -> None:
     import os
 
     from companion.sim.drivers.lifetime import die_with_parent
-    from companion.sim.render import Renderer
     from companion.sim.render.frame_link import FrameServer
-    from companion.sim.world import scenarios
 
     die_with_parent(parent_pid)
     try:
@@ -51,66 +49,85 @@ def render_main(cfg: dict, shared, stop, port_q, parent_pid: int) -> None:
         pass
     server = FrameServer("127.0.0.1", cfg["frame_port"])  # first: the mock need not wait for the world
     port_q.put(server.port)
-    world = scenarios.build(cfg["scenario"], cfg["seed"])
-    cam = PinholeCamera(cfg["fx"], cfg["fy"], cfg["cx"], cfg["cy"], cfg["width"], cfg["height"], cfg["mount_pitch_deg"])
-    renderer = Renderer(world, cam, seed=cfg["seed"], noise_std=cfg["noise_std"], exposure_s=cfg["exposure_s"])
     log = open(cfg["truth_log"], "a", buffering=1, encoding="utf-8") if cfg.get("truth_log") else None
-    period = 1.0 / cfg["rate_hz"]
-    nxt = time.monotonic()
-    last_stats = nxt
-    seq = late = not_rendered = 0
-    demand = cfg.get("render_mode", "demand") == "demand"
-    max_wait = 3.0 * period  # demand mode still renders when the pending frame is this old
-    last_pub = 0.0
-    render_ms: list[float] = []
-    r2 = (lambda b: None if b is None else [round(float(x), 2) for x in b])
     try:
-        while not stop.is_set():
-            if os.getppid() != parent_pid:
-                break
-            now = time.monotonic()
-            if now < nxt:
-                time.sleep(min(0.05, nxt - now))
-                continue
-            if now - nxt > period:
-                skipped = int((now - nxt) / period)
-                late += skipped
-                nxt += skipped * period
-            nxt += period
-            with shared.get_lock():
-                v = np.array(shared[:], float)
-            if v[0] < 0.5:
-                continue
-            if demand and seq > 0:
-                # demand mode: while the app has not taken the last frame (and it is fresh enough),
-                # rendering another one would only burn the CPU the app's perception needs.
-                consumed = server.consumed_seq()
-                if consumed is None or (consumed < seq - 1 and now - last_pub < max_wait):
-                    not_rendered += 1
-                    continue
-            tw, pos, q, omega = v[2], v[3:6], v[6:10], v[10:13]
-            t0 = time.monotonic()
-            res = renderer.render(tw, pos, quat_to_rot(q), omega, seq=seq)
-            ms = (time.monotonic() - t0) * 1000.0
-            server.publish(seq, t0, res.image_bgr, res.truth_box_xywh_px)
-            last_pub = t0
-            if log is not None:
-                log.write(json.dumps({"kind": "frame", "seq": seq, "t_s": t0, "t_world": tw,
-                                      "truth": r2(res.truth_box_xywh_px), "in_image": r2(res.in_image_box_xywh_px),
-                                      "visible": round(res.visible_fraction, 3), "render_ms": round(ms, 2)},
-                                     separators=(",", ":")) + "\n")
-            render_ms.append(ms)
-            seq += 1
-            if t0 - last_stats >= 1.0 and log is not None:
-                last_stats = t0
-                log.write(json.dumps({"kind": "render_stats", "t_s": t0, "frames": seq, "late": late,
-                                      "not_rendered": not_rendered, "mode": "demand" if demand else "all",
-                                      "dropped": server.dropped, "clients": server.n_clients,
-                                      "render_ms_mean": round(float(np.mean(render_ms[-60:])), 2)}) + "\n")
+        loop = _RenderLoop(cfg, server, log)
+        while not stop.is_set() and os.getppid() == parent_pid:
+            loop.tick(shared)
     finally:
         server.close()
         if log is not None:
             log.close()
+
+
+def _r2(b):
+    return None if b is None else [round(float(x), 2) for x in b]
+
+
+class _RenderLoop:
+    """One camera tick at a time (:meth:`tick`): wait for the tick, skip ticks the host was too busy
+    for (counted ``late``), and in demand mode skip rendering while the app has not taken the last
+    frame and it is fresh (``not_rendered``: another frame would only burn the CPU the app's
+    perception needs); else render the newest shared state, publish, log."""
+
+    def __init__(self, cfg: dict, server, log):
+        from companion.sim.render import Renderer
+        from companion.sim.world import scenarios
+
+        world = scenarios.build(cfg["scenario"], cfg["seed"])
+        cam = PinholeCamera(cfg["fx"], cfg["fy"], cfg["cx"], cfg["cy"], cfg["width"], cfg["height"],
+                            cfg["mount_pitch_deg"])
+        self.renderer = Renderer(world, cam, seed=cfg["seed"], noise_std=cfg["noise_std"], exposure_s=cfg["exposure_s"])
+        self.server, self.log = server, log
+        self.period = 1.0 / cfg["rate_hz"]
+        self.nxt = self.last_stats = time.monotonic()
+        self.seq = self.late = self.not_rendered = 0
+        self.demand = cfg.get("render_mode", "demand") == "demand"
+        self.max_wait = 3.0 * self.period  # demand mode still renders when the pending frame is this old
+        self.last_pub = 0.0
+        self.render_ms: list[float] = []
+
+    def tick(self, shared) -> None:
+        now = time.monotonic()
+        if now < self.nxt:
+            time.sleep(min(0.05, self.nxt - now))
+            return
+        if now - self.nxt > self.period:
+            skipped = int((now - self.nxt) / self.period)
+            self.late += skipped
+            self.nxt += skipped * self.period
+        self.nxt += self.period
+        with shared.get_lock():
+            v = np.array(shared[:], float)
+        if v[0] < 0.5:
+            return
+        if self.demand and self.seq > 0:
+            consumed = self.server.consumed_seq()
+            if consumed is None or (consumed < self.seq - 1 and now - self.last_pub < self.max_wait):
+                self.not_rendered += 1
+                return
+        self._render(v)
+
+    def _render(self, v: np.ndarray) -> None:
+        tw, pos, q, omega = v[2], v[3:6], v[6:10], v[10:13]
+        t0 = time.monotonic()
+        res = self.renderer.render(tw, pos, quat_to_rot(q), omega, seq=self.seq)
+        ms = (time.monotonic() - t0) * 1000.0
+        self.server.publish(self.seq, t0, res.image_bgr, res.truth_box_xywh_px)
+        self.last_pub = t0
+        if self.log is not None:
+            self.log.write(json.dumps({"kind": "frame", "seq": self.seq, "t_s": t0, "t_world": tw,
+                                       "truth": _r2(res.truth_box_xywh_px), "in_image": _r2(res.in_image_box_xywh_px),
+                                       "visible": round(res.visible_fraction, 3), "render_ms": round(ms, 2)},
+                                      separators=(",", ":")) + "\n")
+        self.render_ms.append(ms)
+        self.seq += 1
+        if t0 - self.last_stats >= 1.0 and self.log is not None:
+            self.last_stats = t0
+            self.log.write(json.dumps({"kind": "render_stats", "t_s": t0, "frames": self.seq, "late": self.late,
+                                       "not_rendered": self.not_rendered, "mode": "demand" if self.demand else "all",
+                                       "dropped": self.server.dropped, "clients": self.server.n_clients,
+                                       "render_ms_mean": round(float(np.mean(self.render_ms[-60:])), 2)}) + "\n")
 
 
 class SimCamera:
