@@ -66,16 +66,6 @@ class BoxPrompt:
 TrackerPrompt = PointPrompt | BoxPrompt
 
 
-def start_call(prompt: TrackerPrompt) -> tuple[str, dict]:
-    """How a ``start`` is recorded: the op name and prompt fields of the face before ``start``
-    (``select_point`` x_px / y_px, ``select_box`` box_xywh_px), so recordings old and new replay
-    alike.  Here, not in tracking/: the recording tap must not import the tracker (filterpy, scipy:
-    1-3 s of imports a stop during start-up would wait for)."""
-    if isinstance(prompt, PointPrompt):
-        return "select_point", {"x_px": prompt.x_px, "y_px": prompt.y_px}
-    return "select_box", {"box_xywh_px": prompt.box_xywh_px}
-
-
 @dataclass(frozen=True, slots=True)
 class ImuSample:
     """Newest attitude + body rates (+ specific force when the link has it)."""
@@ -165,6 +155,10 @@ class TargetEstimate:
     # whole frame (re-detection: the target is not where it is believed)
     mask_box_xywh_px: np.ndarray | None = None
     full_search: bool = False
+    # the tracker's count of its calls when the call that returned this took effect: the order in
+    # which calls from several threads changed its state, which their returns need not keep (a
+    # recording sorts by it); -1: not counted
+    call_seq: int = -1
 
     @property
     def centre_px(self) -> np.ndarray:

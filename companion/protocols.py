@@ -40,7 +40,9 @@ class TargetTracker(Protocol):
     (``Frame.image_bgr``; None where the caller has no pixels, e.g. a recording without images: the
     pixel layers then sit the frame out); ``detections`` are the same frame's (their ``t_s`` /
     ``frame_seq`` are the frame's time and number).  The image, not the Frame, so that no ground
-    truth (``Frame.truth_box_xywh_px``) can reach the tracker.
+    truth (``Frame.truth_box_xywh_px``) can reach the tracker.  Each call returns the estimate it
+    left, whose ``call_seq`` (when the tracker counts its calls) orders the calls as they took
+    effect: what a recording of the calls made from several threads is replayed in.
     """
 
     def start(self, image_bgr: np.ndarray | None, detections: Detections | None,
@@ -59,7 +61,9 @@ class TargetTracker(Protocol):
         carries the detector's hints for the next frame (``mask_box_xywh_px``, ``full_search``)."""
         ...
 
-    def release(self) -> None: ...
+    def release(self) -> TargetEstimate:
+        """Forget the target; -> the (idle) estimate it leaves."""
+        ...
 
 
 @runtime_checkable

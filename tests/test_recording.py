@@ -263,15 +263,16 @@ def test_lossless_recording_of_the_embedded_detector_replays_exactly(tmp_path):
         np.testing.assert_allclose(r["replay_box"], r["live_box"], atol=1e-6)
 
 
-def test_the_tap_records_a_tracker_without_a_call_hook_under_the_recorded_names():
+def test_the_tap_records_a_plain_tracker_under_the_recorded_names():
     """start(image, detections, prompt) is recorded as select_point / select_box (the names every
-    recording has used, so old and new replay alike), update(image, detections) as update."""
+    recording has used, so old and new replay alike), update(image, detections) as update; a
+    tracker that does not count its calls (call_seq -1, release -> None) is recorded without call_seq."""
     from companion.messages import BoxPrompt, Detections, PointPrompt, TargetEstimate, TrackState
     from companion.operator.tap import RecordingTracker
 
     est = TargetEstimate(t_s=0.0, state=TrackState.IDLE, box_xywh_px=np.full(4, np.nan), velocity_pxps=np.zeros(2))
 
-    class Plain:  # a TargetTracker without call_hook: recorded after each call returns
+    class Plain:  # a TargetTracker of its own
         def __init__(self):
             self.calls = []
 
@@ -303,9 +304,109 @@ def test_the_tap_records_a_tracker_without_a_call_hook_under_the_recorded_names(
     trk.start(img, d, PointPrompt(3.0, 4.0))
     trk.update(None, d)
     trk.start(None, None, BoxPrompt((1.0, 2.0, 3.0, 4.0)))
+    trk.release()
     assert inner.calls == [("start", True, PointPrompt(3.0, 4.0)), ("update", False),
                            ("start", False, BoxPrompt((1.0, 2.0, 3.0, 4.0)))]
     ops = [(e["op"], e.get("image")) for e in rec.events]
-    assert ops == [("select_point", True), ("update", False), ("select_box", False)]
+    assert ops == [("select_point", True), ("update", False), ("select_box", False), ("release", None)]
     assert (rec.events[0]["x_px"], rec.events[0]["y_px"], rec.events[0]["frame_seq"]) == (3.0, 4.0, 7)
     assert rec.events[2]["box_xywh_px"] == [1.0, 2.0, 3.0, 4.0] and rec.events[2]["frame_seq"] is None
+    assert not any("call_seq" in e for e in rec.events)
+
+
+def test_call_schedule_puts_the_calls_in_the_order_they_took_effect():
+    from companion.operator.tap import call_schedule
+
+    def trk(seq, op="predict"):
+        return {"k": "trk", "op": op} if seq is None else {"k": "trk", "op": op, "call_seq": seq}
+
+    det = {"k": "det", "frame_seq": 1}
+    # written: det, predict 2, update 1 (returned late), predict 3; predict 5 before a lost 4
+    ev = [det, trk(2), trk(1, "update"), trk(3), trk(5), {"k": "imu"}]
+    sched = call_schedule(ev)
+    assert {i: [c["call_seq"] for c in cs] for i, cs in sched.items()} == {2: [1, 2], 3: [3], 4: [5]}
+    # a format /2 recording (no call_seq, written in effect order): each call at its own event
+    old = [det, trk(None, "update"), trk(None), trk(None, "mask")]
+    assert {i: [c["op"] for c in cs] for i, cs in call_schedule(old).items()} == {1: ["update"], 2: ["predict"], 3: ["mask"]}
+
+
+class _Stamps:
+    """The recording tap's recorder, which holds the update's event back until the test has made
+    (and recorded) predicts: a return that comes after calls which took effect later."""
+
+    def __init__(self, recorder):
+        import threading
+
+        self.recorder, self.returned, self.go = recorder, threading.Event(), threading.Event()
+
+    def on_tracker_call(self, ev):
+        if ev["op"] == "update":
+            self.returned.set()
+            assert self.go.wait(10.0)
+        self.recorder.on_tracker_call(ev)
+
+
+def test_calls_returning_out_of_order_replay_in_the_order_they_took_effect(tmp_path):
+    """A real Tracker behind the recording decorator, an update in a worker thread that returns
+    only after predicts made meanwhile (after its commit) were recorded: the recording's written
+    order is not the order the calls changed the state, and the replay, sorting by call_seq,
+    reproduces every live result exactly (in the written order the predicts would miss the update).
+    The update takes a prepare() of its frame, as in the app; a frame prepared and never updated
+    (its detection failed) moved the template layer unseen, and the replay counts it."""
+    import threading
+
+    from companion.config import TrackerConfig
+    from companion.messages import Detections, PointPrompt
+    from companion.operator.tap import RecordingTracker
+    from companion.tracking import Tracker
+
+    cfg = TrackerConfig(lambda_template=3.0, template_backend="ncc", template_carry=True)
+    rng = np.random.default_rng(3)
+    bg = rng.integers(0, 120, (240, 320, 3), dtype=np.uint8)
+    tex = rng.integers(120, 255, (30, 20, 3), dtype=np.uint8)
+    frames, dets = {}, {}
+    for seq, x in ((1, 100), (2, 104), (3, 108)):
+        img = bg.copy()
+        img[100:130, x:x + 20] = tex
+        frames[seq] = Frame(t_s=0.1 * seq, seq=seq, image_bgr=img, truth_box_xywh_px=(x, 100.0, 20.0, 30.0))
+        dets[seq] = Detections(0.1 * seq, seq, (320, 240), np.array([[x, 100, 20, 30]], np.float32), np.ones(1, np.float32))
+    recorder = Recorder(tmp_path / "r", _prof(image_format="raw")).start()
+    gate = _Stamps(recorder)
+    trk = RecordingTracker(Tracker(cfg, None), gate)
+    recorder.on_detections(frames[1], dets[1])
+    trk.start(frames[1].image_bgr, dets[1], PointPrompt(110.0, 115.0))
+    trk.predict(0.15, np.zeros(3))
+    trk.prepare(frames[2].image_bgr, frames[2].t_s)  # while the detector runs
+    recorder.on_detections(frames[2], dets[2])
+    worker = threading.Thread(target=trk.update, args=(frames[2].image_bgr, dets[2]))
+    worker.start()
+    assert gate.returned.wait(10.0)  # committed and returned, not yet recorded
+    live = [trk.predict(0.2 + 0.01 * k, np.array([0.0, 0.0, 0.1])) for k in range(1, 6)]
+    gate.go.set()
+    worker.join(10.0)
+    trk.prepare(frames[1].image_bgr, 0.25)  # a frame at 0.25 s whose detection failed: never updated
+    recorder.on_detections(frames[3], dets[3])
+    trk.update(frames[3].image_bgr, dets[3])
+    recorder.close()
+
+    rec = load_recording(tmp_path / "r")
+    written = [e["call_seq"] for e in rec.events if e["k"] == "trk" and e["op"] != "prepare"]
+    assert written == [1, 2, 4, 5, 6, 7, 8, 3, 9]  # the update (3) written after the later predicts
+
+    class Recorded:  # the live detections again (the replay's perception)
+        name = "recorded"
+
+        def process(self, frame, mask_box_xywh_px=None, full_search=False):
+            return dets[frame.seq]
+
+    res = replay_recording(rec, perception=Recorded(), tracker=Tracker(cfg, None))
+    assert res["mode"] == "calls" and res["replayed"] == 3 and res["skipped_calls"] == 0
+    assert res["prepared_not_updated"] == 1
+    for r in res["rows"]:
+        assert r["replay_state"] == r["live_state"] == "tracking"
+        assert r["replay_box"] == r["live_box"]
+    assert res["predicts"] == 6 and res["predict_max_abs_px"] == 0.0
+    assert live[-1].box_xywh_px[0] > 103  # the predicts came from the updated state
+    for e in rec.events:  # the same calls in their written order: the predicts miss the update
+        e.pop("call_seq", None)
+    assert replay_recording(rec, perception=Recorded(), tracker=Tracker(cfg, None))["predict_max_abs_px"] > 1.0

@@ -74,11 +74,12 @@ def test_predict_runs_while_a_slow_template_update_is_in_progress():
     th = threading.Thread(target=worker)
     th.start()
     assert layer.started.wait(5.0)
-    durations = []
+    durations, seqs = [], []
     for k in range(50):  # 0.5 s of 100 Hz predicts, all while the update's pixel work runs
         t0 = time.perf_counter()
         est = tr.predict(0.1 + 0.01 * (k + 1), np.zeros(3))
         durations.append(time.perf_counter() - t0)
+        seqs.append(est.call_seq)
         assert est.state == TrackState.TRACKING
     assert th.is_alive(), "the update finished by itself: the test did not overlap it with predicts"
     release.set()
@@ -91,7 +92,11 @@ def test_predict_runs_while_a_slow_template_update_is_in_progress():
     est = result["est"]
     assert est.state == TrackState.TRACKING
     np.testing.assert_allclose(est.measured_box_xywh_px[:2], [104, 100], atol=2.0)
-    assert abs(tr.predict(0.7, np.zeros(3)).box_xywh_px[0] - 104) < 6.0
+    # call_seq orders the calls as they took effect: the update, issued first, committed after the
+    # predicts, and the next call comes after it
+    assert seqs == list(range(seqs[0], seqs[0] + 50)) and est.call_seq == seqs[-1] + 1
+    later = tr.predict(0.7, np.zeros(3))
+    assert later.call_seq == est.call_seq + 1 and abs(later.box_xywh_px[0] - 104) < 6.0
 
 
 def test_release_during_the_pixel_work_drops_the_commit():
@@ -100,11 +105,12 @@ def test_release_during_the_pixel_work_drops_the_commit():
     th = threading.Thread(target=lambda: out.setdefault("est", tr.update(_image(100, 100), Detections(0.1, 1, (320, 240), box, np.ones(1, np.float32)))))
     th.start()
     assert layer.started.wait(5.0)
-    tr.release()  # the operator lets go while the frame is being processed
+    gone = tr.release()  # the operator lets go while the frame is being processed
     release.set()
     th.join(15.0)
     assert tr.state == TrackState.IDLE  # the stale update did not resurrect the target
-    assert out["est"].state == TrackState.IDLE
+    assert out["est"].state == TrackState.IDLE and gone.state == TrackState.IDLE
+    assert out["est"].call_seq == gone.call_seq + 1  # its dropped commit took effect after the release
 
 
 def test_a_start_during_the_pixel_work_waits_for_it_and_the_decisions_have_no_threads():

@@ -4,10 +4,12 @@ A fresh perception + tracker is built from a profile (the recording's own by def
 one: another detector, other tracker weights), and every recorded frame's detections re-computed.
 
 When the app's tracker was wrapped in tap.py's RecordingTracker, the recording holds every tracker
-call in order on /companion/tracker_call ("calls" mode): the replay re-issues each (predict with the same time and gyro,
-update / start on the re-computed detections of the same frame -- a recorded ``select_point`` /
-``select_box`` is a ``start`` with a PointPrompt / BoxPrompt --, release) and compares each result
-with the live one.  Otherwise ("events" mode) it rebuilds the calls from the observer events:
+call on /companion/tracker_call ("calls" mode): the replay re-issues each (predict with the same
+time and gyro, update / start on the re-computed detections of the same frame -- a recorded
+``select_point`` / ``select_box`` is a ``start`` with a PointPrompt / BoxPrompt --, release) in the
+order the calls took effect (their ``call_seq``: :func:`companion.operator.tap.call_schedule`; the
+written order in recordings without it), and compares each result with the live one.  Otherwise
+("events" mode) it rebuilds the calls from the observer events:
 
 * an attitude sample -> ``tracker.predict(t, gyro)``;
 * a processed frame with an image -> ``perception.process(frame, mask)`` then ``tracker.update`` (or, on the
@@ -39,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.eval.replay_report import score, write_eval_outputs  # noqa: F401 (score: this module's API too)
 from companion.messages import BoxPrompt, Frame, PointPrompt, TrackState
 
 NAN4 = [math.nan] * 4
@@ -222,52 +225,69 @@ def replay_recording(rec: Recording, profile=None, *, perception=None, tracker=N
 
 
 def _replay_calls(rec, profile, perception, tracker, frames: _Frames) -> dict[str, Any]:
+    from companion.operator.tap import call_schedule
+
     rows: list[dict] = []
-    pred_err, preds, skipped = 0.0, 0, 0
-    for ev in rec.stream():
-        k = ev.get("k")
-        if k == "det":
+    stats = {"pred_err": 0.0, "preds": 0, "skipped": 0}
+    schedule = call_schedule(rec.events)  # the calls in the order they took effect (call_seq)
+    for i, ev in enumerate(rec.stream()):
+        if ev.get("k") == "det":
             frames.process(ev, tracker)
-            continue
-        if k != "trk":
-            continue
-        op = ev.get("op")
-        out = ev.get("result") or {}
-        live_state = out.get("state", "idle")
-        if op == "predict":
-            g = ev.get("gyro_frd_radps")
-            gyro = None if g is None else np.asarray([math.nan if v is None else v for v in g], float)
-            est = tracker.predict(float(ev["t_s"]), gyro)
-            lb, rb = _est_box(live_state, out.get("box_xywh_px")), _est_box(est.state.value, est.box_xywh_px.tolist())
-            if all(math.isfinite(v) for v in lb + rb):
-                pred_err = max(pred_err, max(abs(a - b) for a, b in zip(lb, rb)))
-            preds += 1
-        elif op == "release":
-            tracker.release()
-        elif op in ("update", "select_point", "select_box"):
-            seq = ev.get("frame_seq")
-            dets = frames.dets.get(seq) if seq is not None else None
-            if dets is None and op != "select_box":
-                skipped += 1  # its frame's image was not recorded
-                continue
-            img = frames.images.get(seq) if ev.get("image") else None
-            if op == "update":
-                est = tracker.update(img, dets)
-            elif op == "select_point":
-                est = tracker.start(img, dets, PointPrompt(float(ev["x_px"]), float(ev["y_px"])))
-            else:
-                est = tracker.start(img, dets, BoxPrompt(np.asarray(_box(ev["box_xywh_px"]), float)))
-            if seq is None or seq not in frames.truth:
-                continue
-            st = est.state.value
-            rows.append({"seq": int(seq), "t": float(ev.get("t_s") or dets.t_s), "op": op, "truth": frames.truth[seq],
-                         "image": frames.files.get(seq), "live_state": live_state,
-                         "live_box": _est_box(live_state, out.get("box_xywh_px")),
-                         "replay_state": st, "replay_box": _est_box(st, est.box_xywh_px.tolist())})
-    return _summary(rec, rec.events, rows, frames, profile, perception, mode="calls", predicts=preds,
-                    predict_max_abs_px=pred_err, skipped_calls=skipped,
+        for call in schedule.get(i, ()):
+            _reissue(call, tracker, frames, rows, stats)
+    return _summary(rec, rec.events, rows, frames, profile, perception, mode="calls", predicts=stats["preds"],
+                    predict_max_abs_px=stats["pred_err"], skipped_calls=stats["skipped"],
                     selections=sum(1 for r in rows if r["op"] != "update"),
-                    releases=sum(1 for e in rec.events if e.get("k") == "trk" and e.get("op") == "release"))
+                    releases=sum(1 for e in rec.events if e.get("k") == "trk" and e.get("op") == "release"),
+                    prepared_not_updated=_prepared_not_updated(rec.events))
+
+
+def _prepared_not_updated(events: list[dict]) -> int:
+    """Frames the live tracker prepared, never updated (or started on: their detection failed), and
+    updated after: its template layer had moved on them where the replay cannot follow
+    (tap.RecordingTracker._prepare).  Not the last frames, whose update the recording's end cut."""
+    trk = [e for e in events if e.get("k") == "trk"]
+    frame_calls = [i for i, e in enumerate(trk) if e.get("op") in ("update", "select_point", "select_box")]
+    done = {trk[i].get("t_s") for i in frame_calls}
+    last = frame_calls[-1] if frame_calls else -1
+    return sum(1 for i, e in enumerate(trk[:last]) if e.get("op") == "prepare" and e.get("t_s") not in done)
+
+
+def _reissue(ev: dict, tracker, frames: _Frames, rows: list[dict], stats: dict) -> None:
+    """One recorded tracker call on the replay's tracker; an update / start adds its row."""
+    op = ev.get("op")
+    out = ev.get("result") or {}
+    live_state = out.get("state", "idle")
+    if op == "predict":
+        g = ev.get("gyro_frd_radps")
+        gyro = None if g is None else np.asarray([math.nan if v is None else v for v in g], float)
+        est = tracker.predict(float(ev["t_s"]), gyro)
+        lb, rb = _est_box(live_state, out.get("box_xywh_px")), _est_box(est.state.value, est.box_xywh_px.tolist())
+        if all(math.isfinite(v) for v in lb + rb):
+            stats["pred_err"] = max(stats["pred_err"], max(abs(a - b) for a, b in zip(lb, rb)))
+        stats["preds"] += 1
+    elif op == "release":
+        tracker.release()
+    elif op in ("update", "select_point", "select_box"):
+        seq = ev.get("frame_seq")
+        dets = frames.dets.get(seq) if seq is not None else None
+        if dets is None and op != "select_box":
+            stats["skipped"] += 1  # its frame's image was not recorded
+            return
+        img = frames.images.get(seq) if ev.get("image") else None
+        if op == "update":
+            est = tracker.update(img, dets)
+        elif op == "select_point":
+            est = tracker.start(img, dets, PointPrompt(float(ev["x_px"]), float(ev["y_px"])))
+        else:
+            est = tracker.start(img, dets, BoxPrompt(np.asarray(_box(ev["box_xywh_px"]), float)))
+        if seq is None or seq not in frames.truth:
+            return
+        st = est.state.value
+        rows.append({"seq": int(seq), "t": float(ev.get("t_s") or dets.t_s), "op": op, "truth": frames.truth[seq],
+                     "image": frames.files.get(seq), "live_state": live_state,
+                     "live_box": _est_box(live_state, out.get("box_xywh_px")),
+                     "replay_state": st, "replay_box": _est_box(st, est.box_xywh_px.tolist())})
 
 
 def _replay_events(rec, profile, perception, tracker, frames: _Frames) -> dict[str, Any]:
@@ -317,84 +337,6 @@ def _replay_events(rec, profile, perception, tracker, frames: _Frames) -> dict[s
                     selections=len(select_at), releases=len(release_at))
 
 
-def score(result: dict[str, Any]) -> dict[str, Any]:
-    """`companion eval`'s metrics of the replay vs the live boxes (and vs truth when recorded)."""
-    from companion.eval.metrics import iou_pairwise, sequence_metrics
-
-    rows = result["rows"]
-    out: dict[str, Any] = {k: v for k, v in result.items() if k != "rows"}
-    if not rows:
-        return out
-    rp = np.array([r["replay_box"] for r in rows], float)
-    lv = np.array([r["live_box"] for r in rows], float)
-    tr = np.array([r["truth"] for r in rows], float)
-    rfail = ~np.all(np.isfinite(rp), axis=1)
-    lfail = ~np.all(np.isfinite(lv), axis=1)
-    out["replay_vs_live"] = sequence_metrics(rp, lv, rfail, track_s=result.get("perception_s", 0.0))
-    both = ~rfail & ~lfail
-    iou = iou_pairwise(np.nan_to_num(rp), np.nan_to_num(lv))
-    out["agreement"] = {
-        "frames": len(rows),
-        "state_agreement": float(np.mean([r["replay_state"] == r["live_state"] for r in rows])),
-        "both_have_box": int(both.sum()),
-        "mean_iou_where_both": float(iou[both].mean()) if both.any() else None,
-        "min_iou_where_both": float(iou[both].min()) if both.any() else None,
-        "max_abs_px_where_both": float(np.abs(rp[both] - lv[both]).max()) if both.any() else None,
-    }
-    if np.any(np.all(np.isfinite(tr), axis=1)):
-        out["replay_vs_truth"] = sequence_metrics(rp, tr, rfail)
-        out["live_vs_truth"] = sequence_metrics(lv, tr, lfail)
-    return out
-
-
-def _eval_boxes(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """NaN rows (no box) -> `companion eval`'s convention: failed, box = last position, size 0."""
-    out = np.zeros_like(boxes)
-    failed = ~np.all(np.isfinite(boxes), axis=1)
-    last = np.zeros(4)
-    for i, b in enumerate(boxes):
-        if failed[i]:
-            out[i] = [last[0], last[1], 0.0, 0.0]
-        else:
-            out[i] = last = b
-    return out, failed
-
-
-def write_eval_outputs(out_dir: Path, name: str, rec: Recording, rows: list[dict], ref: np.ndarray,
-                       trackers: dict[str, np.ndarray], notes: list[str], render: bool) -> dict:
-    """The files `companion eval` writes (metrics.json, summary.md, success.png, precision.png,
-    render/NAME.mp4), with ``ref`` as the annotation, for one recording seen as one sequence."""
-    from companion.eval.datasets import Sequence
-    from companion.eval.metrics import sequence_metrics
-    from companion.eval.plots import precision_plot, success_plot
-    from companion.eval.runner import summarise
-    from companion.eval.summary import write_summary
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    per: dict[str, dict] = {}
-    for tname, boxes in trackers.items():
-        b, failed = _eval_boxes(np.asarray(boxes, float))
-        m = sequence_metrics(b, ref, failed)
-        m["boxes"], m["failed"] = b.tolist(), failed.astype(int).tolist()
-        per[tname] = m
-    summary = summarise({name: per})
-    summary["notes"] = notes
-    (out_dir / "metrics.json").write_text(json.dumps(summary, indent=1))
-    write_summary(out_dir / "summary.md", summary, notes)
-    success_plot(summary["mean"], out_dir / "success.png")
-    precision_plot(summary["mean"], out_dir / "precision.png")
-    if render and rows:
-        from companion.eval.render import render_sequence
-
-        ts = np.array([r["t"] for r in rows], float)
-        dt = float(np.median(np.diff(ts))) if len(ts) > 1 else 0.0
-        fps = 1.0 / dt if dt > 1e-3 else 15.0
-        seq = Sequence(name, [Path(r["image"]) for r in rows], np.asarray(ref, float), fps)
-        (out_dir / "render").mkdir(exist_ok=True)
-        render_sequence(seq, per, out_dir / "render" / f"{name}.mp4", fps=fps)
-    return summary
-
-
 def run_replay(directory: str | Path, profile=None, out: str | Path | None = None, render: bool = False) -> dict[str, Any]:
     """Load, replay, score; write OUT/replay.json + OUT/boxes.csv, and `companion eval`'s files in
     OUT/vs_live/ (the live tracker's boxes as the annotation) and, when the recording has the
@@ -419,11 +361,11 @@ def run_replay(directory: str | Path, profile=None, out: str | Path | None = Non
         tr = np.array([r["truth"] for r in rows], float)
         notes = [f"recording {rec.dir} ({len(rows)} frames replayed, mode {result['mode']})",
                  f"replay profile {result['profile']} (perception {result['perception']})"]
-        write_eval_outputs(out_dir / "vs_live", name, rec, rows, lv, {"replay": rp},
+        write_eval_outputs(out_dir / "vs_live", name, rows, lv, {"replay": rp},
                            notes + ["annotation = the live tracker's boxes (frames where it had none are left out)"], render)
         metrics["outputs"] = [str(out_dir / "vs_live")]
         if np.any(np.all(np.isfinite(tr), axis=1)):
-            write_eval_outputs(out_dir / "vs_truth", name, rec, rows, tr, {"replay": rp, "live": lv},
+            write_eval_outputs(out_dir / "vs_truth", name, rows, tr, {"replay": rp, "live": lv},
                                notes + ["annotation = the simulator's true box"], render)
             metrics["outputs"].append(str(out_dir / "vs_truth"))
     (out_dir / "replay.json").write_text(json.dumps(metrics, indent=1, allow_nan=False, default=str), encoding="utf-8")

@@ -40,7 +40,9 @@ import numpy as np
 
 from companion.io import flightlog_schemas as S
 
-FORMAT = "companion-flightlog/2"
+# /3: tracker_call events carry ``call_seq`` (the order the calls took effect; replay sorts by it).
+# /2 (none: written in that order already) and /3 both read and replay.
+FORMAT = "companion-flightlog/3"
 MAGIC = b"\x89MCAP0\r\n"
 SEGMENT_GLOB = "flight-*.mcap"
 META, CLOSE_META = "companion", "companion.close"

@@ -168,13 +168,15 @@ PROMPT = obj("companion.Prompt", "Operator prompts", {
     "t_s": T_S, "kind": string("point | box | release"), "x_px": num("Point x", nullable=True),
     "y_px": num("Point y", nullable=True), "box_xywh_px": vec(4, BOX, nullable=True)})
 
-TRACKER_CALL = obj("companion.TrackerCall", "Every tracker call in the order it changed the tracker (replay re-issues them)", {
-    "op": string("predict | update | select_point | select_box | mask | release"), "t_s": num("Call time", nullable=True),
+TRACKER_CALL = obj("companion.TrackerCall", "Every tracker call with its result (replay re-issues them in call_seq order)", {
+    "op": string("predict | update | select_point | select_box | release | prepare | mask (format /2)"), "t_s": num("Call time", nullable=True),
     "gyro_frd_radps": vec(3, "predict: body rates, rad/s", nullable=True),
     "frame_seq": integer("update / select: the frame's detections", nullable=True),
     "x_px": num("select_point: x"), "y_px": num("select_point: y"),
     "box_xywh_px": vec(4, "select_box / mask: " + BOX, nullable=True),
-    "image": boolean("The call got the frame's image"), "result": RESULT})
+    "image": boolean("The call got the frame's image"), "result": RESULT,
+    "call_seq": integer("The tracker's count when the call took effect: the replay order (format /3; "
+                        "absent in /2, whose events are in that order)")})
 
 DROPPED = obj("companion.Dropped", "What the recorder had to drop so far (queue full), per kind",
               {"counts": {"type": "object", "additionalProperties": {"type": "integer"}}})

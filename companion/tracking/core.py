@@ -210,8 +210,8 @@ class TrackerCore(Choice, PixelWork):
     def _snapshot(self, t: float, image_bgr) -> PixelSnapshot:
         """Phase 1 of an update: which pixel layers run on this frame and their priors.  No
         _advance here: phase 1 only reads the state (the commit advances it), so the state changes
-        exactly where the call hook records them and a replay re-issuing the recorded calls
-        integrates the filter over the same steps."""
+        only where the wrapper stamps a call's ``call_seq``, and a replay re-issuing the recorded
+        calls in that order integrates the filter over the same steps."""
         use_tmpl = self.refiner is not None and image_bgr is not None and self.refiner.ready
         use_dcf = self.learned is not None and image_bgr is not None and self.learned.ready
         if self.state != TrackState.TRACKING or self._last_box is None:

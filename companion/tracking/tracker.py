@@ -31,22 +31,25 @@ Promises
   joined by ``close``); the next ``update`` whose image IS that object (identity, not equality)
   and whose target is the same takes it, and returns exactly what it returns without ``prepare``
   (see ``companion.tracking.pixels``).  Any other update does the pixel work itself.
-* ``call_hook(op, estimate, **args)``, when set (the recording tap), is called under the state
-  lock at the instant each call takes effect: a recording lists ``select_point`` / ``select_box``
-  / ``predict`` / ``update`` / ``release`` in the order in which they changed the state, and
-  nothing changes the filter state outside a hooked section, so replaying the recorded calls in
-  order integrates the filter over the same steps.
+* Call order: every ``start`` / ``predict`` / ``update`` / ``release`` returns its estimate stamped
+  (``TargetEstimate.call_seq``, counted under the state lock in the section where the call takes
+  effect: a start's selection, a predict, an update's commit or dropped commit, a release).
+  Nothing changes the filter state outside a stamped section, so the calls re-issued in
+  ``call_seq`` order integrate the filter over the same steps -- the order a recording of the calls
+  (operator/tap.py, which records each as it returns: at a fine thread switch interval a few in
+  10^4 return out of that order) is replayed in.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from companion.frames import PinholeCamera
-from companion.messages import BoxPrompt, Detections, PointPrompt, TargetEstimate, TrackerPrompt, TrackState, start_call
+from companion.messages import BoxPrompt, Detections, PointPrompt, TargetEstimate, TrackerPrompt, TrackState
 from companion.tracking.click import click_start
 from companion.tracking.core import TrackerCore
 
@@ -75,15 +78,16 @@ class Tracker(TrackerCore):
         self._lock = threading.Lock()  # the filter state: held for sub-ms sections only
         self._pix_lock = threading.Lock()  # the pixel layers' work; order: _pix_lock -> _lock
         self._gen = 0  # bumped by every start / release: an update that straddles one is dropped
-        self.call_hook = None  # the recording tap's hook (see Promises)
+        self._calls = 0  # calls that took effect so far: each result's call_seq (see Promises)
         self._pending_learn = None  # (gen, image, box, confirmed) the layers learn before the next locate
         self._prepared = None  # (image, gen, snapshot, template result, learned look) of prepare()
         self._learned_pool = None  # prepare()'s thread for the learned layer (created on first use)
         super().__init__(cfg, camera, refiner, learned)
 
-    def _hook(self, op: str, est: TargetEstimate | None, **args) -> None:
-        if self.call_hook is not None:
-            self.call_hook(op, est, **args)
+    def _stamped(self, est: TargetEstimate) -> TargetEstimate:
+        """``est`` with the next call_seq.  Under the state lock, where the call takes effect."""
+        self._calls += 1
+        return dataclasses.replace(est, call_seq=self._calls)
 
     def _take_pending(self, gen: int):
         """The previous frame's learn for the pixel work: (image, box, confirmed), None if none or
@@ -98,8 +102,7 @@ class Tracker(TrackerCore):
         plausible scale, else a native-resolution local search of ``image_bgr``; the box contains
         the click), IDLE if the point is outside / nothing found.  ``BoxPrompt``: the given box; its
         appearance is the best-overlapping detection's feature.  The pixel layers start on
-        ``image_bgr`` (none when it is None).  Recorded by ``call_hook`` as ``select_point`` /
-        ``select_box`` (the names recordings have always used)."""
+        ``image_bgr`` (none when it is None)."""
         point = isinstance(prompt, PointPrompt)
         if not point and not isinstance(prompt, BoxPrompt):
             raise TypeError(f"not a tracker prompt: {prompt!r} (expected PointPrompt or BoxPrompt)")
@@ -113,28 +116,25 @@ class Tracker(TrackerCore):
                     est, box = self._select_point(detections, found)
                 else:
                     est, box = self._select_box(prompt.box_xywh_px, detections)
-                op, fields = start_call(prompt)
-                self._hook(op, est, detections=detections, img=image_bgr is not None, **fields)
+                est = self._stamped(est)
             self._pending_learn = None
             self._start_layers(image_bgr, box if gen == self._gen else None)
             return est
 
     def predict(self, t_s: float, gyro_frd_radps: np.ndarray | None) -> TargetEstimate:
         with self._lock:
-            est = self._predict(t_s, gyro_frd_radps)
-            self._hook("predict", est, t_s=t_s, gyro_frd_radps=gyro_frd_radps)
-            return est
+            return self._stamped(self._predict(t_s, gyro_frd_radps))
 
     def mask_box(self) -> np.ndarray | None:
         """The mask box of the estimate the state gives now (tools; the app reads the estimate's)."""
         with self._lock:
             return self._mask()
 
-    def release(self) -> None:
+    def release(self) -> TargetEstimate:
         with self._lock:
             self._gen += 1
             self._reset()
-            self._hook("release", None)
+            return self._stamped(self._estimate())
 
     def update(self, image_bgr, detections: Detections) -> TargetEstimate:
         """Associate one frame's detections; ``image_bgr`` (the same frame's, or None) feeds the
@@ -143,9 +143,7 @@ class Tracker(TrackerCore):
             t = float(detections.t_s)
             with self._lock:  # phase 1: snapshot
                 if self.state == TrackState.IDLE:
-                    est = self._estimate(t)
-                    self._hook("update", est, detections=detections, img=image_bgr is not None)
-                    return est
+                    return self._stamped(self._estimate(t))
                 gen, snap = self._gen, self._snapshot(t, image_bgr)
             # phase 2, unlocked: the pixel layers (done already when prepare() ran on this image)
             prep, self._prepared = self._prepared, None
@@ -163,8 +161,7 @@ class Tracker(TrackerCore):
                     if learn_box is not None:  # learnt at the start of the next update (or never, on a reset)
                         self._pending_learn = (gen, kept if use_tmpl else None, learn_box,
                                                est.state == TrackState.TRACKING)
-                self._hook("update", est, detections=detections, img=kept is not None)
-            return est
+                return self._stamped(est)
 
     def prepare(self, image_bgr, t_s: float) -> None:
         """Optional, before ``update(image_bgr, detections)`` with the SAME image object (frame time
