@@ -134,3 +134,54 @@ def test_the_size_filter_predicts_the_growth_the_push_builds():
             d -= v / 60
         errs[ff] = float(np.mean(e[30:]))
     assert errs[True] < 0.5 * errs[False]
+
+
+def test_motion_range_of_a_static_target_from_our_travel_and_its_growth():
+    """Flying 1 m/s towards a static target from 6 m, a box of a third of its height (h = f H / 3d)
+    under 10 % noise: the fit reads the range now, not the size's 3x; standing still, or a box that
+    keeps its size as we fly (the target moving with us), gives no reading."""
+    from companion.control.ranging import MotionRange
+
+    rng = np.random.default_rng(0)
+    m, still, pursuit = MotionRange(3.0), MotionRange(3.0), MotionRange(3.0)
+    for i in range(180):
+        t = i / 60
+        h = 520.0 * 1.0 / (6.0 - t) / 3.0
+        m.add(t, t, h * (1.0 + 0.1 * rng.normal()))
+        still.add(t, 0.0, h)
+        pursuit.add(t, t, 520.0 / 6.0 / 3.0 * (1.0 + 0.1 * rng.normal()))
+    assert abs(m.range_m(3.0) - 3.0) < 0.4
+    assert math.isnan(still.range_m(0.0)) and math.isnan(pursuit.range_m(3.0))
+    m.reset()
+    assert math.isnan(m.range_m(3.0))
+
+
+def test_motion_range_stops_the_approach_on_a_box_stuck_on_a_part():
+    """Closing from twice the stand-off on a static target 1 m tall whose box is a third of its
+    height (the tracker's scale stuck on a part), the vehicle flying the push it is commanded: by
+    size alone the approach creeps on to well inside the stand-off; with the motion range it stops
+    within 25 % of it."""
+    cfg = IND.model_copy(update={"accel_filter_s": 0.0, "ground_range": False})
+    d_star = 520.0 * cfg.assumed_target_height_m / (cfg.target_height_frac * 544)
+    final = {}
+    for on in (False, True):
+        r = _reg(cfg.model_copy(update={"motion_range": on}))
+        d, v = 2.0 * d_star, 0.0
+        for i in range(60 * 30):
+            t = i / 60
+            a, _ = r.step(t, 520.0 * 1.0 / d / 3.0, i)
+            r.observe_accel(t, a)
+            v += a / 60
+            d -= v / 60
+        final[on] = d / d_star
+    assert final[False] < 0.6 and 0.75 < final[True] < 1.25, final
+
+
+def test_motion_range_needs_our_speed_and_a_prior_height():
+    import pytest
+    from companion.config import ProfileError
+
+    prof = load_profile("indoor")
+    assert prof.controller.standoff.motion_range
+    with pytest.raises(ProfileError):
+        prof.with_overrides({"controller.standoff.speed_model_leak_per_s": 0.0})

@@ -36,10 +36,17 @@ class StandoffConfig(_Section):
     ground_range: bool = False  # also range the target by where its box's bottom meets flat ground (height from
                                 # PX4); the closer of that and the size reading brakes.  Needs assumed_target_height_m
 
+    motion_range: bool = False  # also range a static target by our own travel against its box's growth, 1/h linear
+                                # in the distance flown (the closer reading brakes: a box stuck on a part grows
+                                # with the target's).  Needs assumed_target_height_m and speed_model_leak_per_s
+    motion_range_window_s: Pos = 3.0  # the travel / box-height fit's window
+
     @model_validator(mode="after")
-    def _ground_range_needs_a_height(self) -> "StandoffConfig":
+    def _ranges_need_their_inputs(self) -> "StandoffConfig":
         if self.ground_range and not self.assumed_target_height_m > 0.0:
             raise ValueError("ground_range needs assumed_target_height_m > 0 (the stand-off in metres)")
+        if self.motion_range and not (self.assumed_target_height_m > 0.0 and self.speed_model_leak_per_s > 0.0):
+            raise ValueError("motion_range needs assumed_target_height_m > 0 and speed_model_leak_per_s > 0 (our speed)")
         return self
 
 

@@ -52,7 +52,13 @@ Robustness to a loose, jumpy detector (beyond the first version; each off at its
   the controller itself commanded (``observe_accel``), leaking at ``speed_model_leak_per_s`` (a
   conservative drag: lower leak = higher v_m = earlier cap), and the push is capped at
   leak v_max + (v_max - v_m) / 1 s (and, backing off, at -leak v_max - (v_max + v_m) / 1 s), so the
-  commanded speed never runs past +-v_max whatever the box says.
+  commanded speed never runs past +-v_max whatever the box says;
+* ``motion_range`` (a static target: indoor's bin, table, TV): a box stuck on a part of the target
+  (the tracker's scale frozen: corridor seed 2, IoU 0.09, 48 px where the bin was 366 px) reads far
+  by its size and by its bottom, and the approach crept on to 1.6 m of a ~3 m stand-off; but the
+  part grows with our approach as the whole does.  :class:`MotionRange` fits 1/h against the
+  distance we flew (the integral of v_model) and reads d = (1/h) / (-slope); the regulator takes
+  the closest of the readings.
 """
 
 from __future__ import annotations
@@ -60,6 +66,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from companion.control.ranging import MotionRange
 
 RHO_GAIN_MIN = 0.5
 # the growth-rate feed-forward's guards: a box that fills the view (d_hat -> 0) or a wild rate
@@ -154,6 +162,8 @@ class StandoffRegulator:
         self.v_model = 0.0  # integral of the commanded forward acceleration (m/s), see observe_accel
         self.a_fwd_mps2 = 0.0  # the newest commanded forward acceleration (the size filter's feed-forward)
         self._t_acc: float | None = None
+        self.travel_m = 0.0  # the integral of v_model: how far we flew forwards (the motion range's s)
+        self.motion = MotionRange(cfg.motion_range_window_s)
         self.reset()
 
     def reset(self) -> None:
@@ -164,6 +174,7 @@ class StandoffRegulator:
         self._rejects = 0
         self._log_aspect_ref: float | None = None
         self._implausible = False
+        self.motion.reset()  # a re-acquired box may hold another part of the target
 
     def observe_accel(self, t_s: float, a_fwd_mps2: float) -> None:
         """The forward (heading-frame) acceleration the controller commanded at t_s, after its limits:
@@ -173,6 +184,7 @@ class StandoffRegulator:
             self.a_fwd_mps2 = float(a_fwd_mps2)
         if self._t_acc is not None and leak > 0.0 and math.isfinite(a_fwd_mps2):
             dt = max(t_s - self._t_acc, 0.0)
+            self.travel_m += dt * self.v_model
             if dt <= 0.1:
                 self.v_model += dt * (a_fwd_mps2 - leak * self.v_model)
             else:  # a gap (no command of ours was flying): drag alone
@@ -242,6 +254,8 @@ class StandoffRegulator:
                     self._rejects = 0
             else:
                 self.filter.update(t_s, h_px, c.size_noise_px, c.size_noise_rel, u)
+                if c.motion_range:
+                    self.motion.add(t_s, self.travel_m, h_px)
         else:
             self.filter.predict(t_s, u)
         h = math.exp(float(self.filter.x[0]))
@@ -254,6 +268,12 @@ class StandoffRegulator:
         # the closer of the two readings: a box cut short (head or feet missed) reads "far" by size
         # but not by where its bottom meets the ground; a box cut at the bottom reads far by both
         rho = max(rho_size, rho_ground) if math.isfinite(rho_ground) else rho_size
+        rho_motion = math.nan
+        if c.motion_range and c.assumed_target_height_m > 0.0:
+            d_m = self.motion.range_m(self.travel_m)
+            if math.isfinite(d_m):
+                rho_motion = self.fy_px * c.assumed_target_height_m / self.h_star_px / d_m
+                rho = max(rho, rho_motion)
         rho = max(rho, 1.0 / (1.0 + c.range_error_max))
         e = 1.0 / rho - 1.0
         lam = c.gain_size_mps2 / max(c.gain_rate_mps, 1e-6)
