@@ -26,8 +26,14 @@ a neighbour or the background.  Here:
    plus shirt plus head are neither), so the choice is often a part.  Unions of the chosen box with
    the proposals beside the click that touch it are scored like any candidate, except that a
    union's support is the mean over its pixels of the support of the part that brought each in (at
-   most the chosen box's; 0 where no part covers it); its contrast and centredness are its own (a
-   click at a walker's centre is near the centre of the walker, not of his trousers).  The search
+   most the chosen box's; 0 where no part covers it), and that its contrast (and the chosen box's,
+   against which the unions compete) is the colour *distribution*'s, not the mean colour's: the
+   share of its pixels whose colours its ring lacks (total variation between the palette
+   histograms of box and ring, the frame's colours as 12 k-means centres).  A whole gathers parts
+   of different colours, whose mean can be the ground's (a jogger's white top over dark trousers
+   averages to the kerb's grey: Jogging-1@102 started on a 22x61 trousers-and-torso union), while
+   none of them is in its ring of ground.  Its centredness is its own (a click at a walker's centre
+   is near the centre of the walker, not of his trousers).  The search
    is a beam over growth steps, not a greedy merge: the simulator's walker is five stacked bands,
    and the union of the clicked band with any one neighbour scores lower than the band while the
    whole figure scores higher.  No new threshold: the same score decides.
@@ -59,6 +65,9 @@ FALLBACK_STEP = 2.0 ** (1.0 / 3.0)
 FALLBACK_ASPECTS = (0.5, 1.0, 2.0)  # w / h
 MAX_MERGES = 8  # a bound on the growth steps per click (cost)
 MERGE_BEAM = 4  # the unions kept per growth step (cost)
+PALETTE_COLOURS = 12  # the frame's colours as this many k-means centres: the union contrast's histogram bins
+PALETTE_SAMPLES = 4096  # pixels (a regular grid) the palette is fitted on (cost)
+PALETTE_ITERATIONS = 8  # Lloyd steps (cost)
 
 
 @dataclass(frozen=True)
@@ -121,6 +130,48 @@ def _lab_contrast(image_bgr: np.ndarray, boxes: np.ndarray, normalised: bool = F
     return np.where((ai > 0) & (ar > 0), out, 0.0)
 
 
+def palette_integral(image_bgr: np.ndarray) -> np.ndarray:
+    """Integral images ``(H + 1, W + 1, K)`` of the one-hot of each pixel's palette colour: the
+    frame's Lab colours as ``PALETTE_COLOURS`` k-means centres (fitted on a regular grid of
+    ``PALETTE_SAMPLES`` pixels, farthest-point initialised from the sample nearest the mean:
+    deterministic, no global RNG), so a box's colour histogram is four lookups."""
+    lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB).astype(np.float32)
+    H, W = lab.shape[:2]
+    step = max(1, int(math.sqrt(H * W / PALETTE_SAMPLES)))
+    pts = lab[step // 2::step, step // 2::step].reshape(-1, 3)
+    cent = [pts[int(np.argmin(((pts - pts.mean(axis=0)) ** 2).sum(axis=1)))]]
+    d = ((pts - cent[0]) ** 2).sum(axis=1)
+    for _ in range(PALETTE_COLOURS - 1):
+        cent.append(pts[int(np.argmax(d))])
+        d = np.minimum(d, ((pts - cent[-1]) ** 2).sum(axis=1))
+    c = np.array(cent)
+    for _ in range(PALETTE_ITERATIONS):
+        lbl = (-2 * pts @ c.T + (c ** 2).sum(axis=1)).argmin(axis=1)
+        for k in range(PALETTE_COLOURS):
+            if (lbl == k).any():
+                c[k] = pts[lbl == k].mean(axis=0)
+    lbl = (-2 * lab.reshape(-1, 3) @ c.T + (c ** 2).sum(axis=1)).argmin(axis=1).reshape(H, W)
+    ii = np.zeros((H + 1, W + 1, PALETTE_COLOURS), np.int32)
+    ii[1:, 1:] = (lbl[..., None] == np.arange(PALETTE_COLOURS)).astype(np.int32).cumsum(axis=0).cumsum(axis=1)
+    return ii
+
+
+def _hist_contrast(ii: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Total-variation distance (0..1) between the palette histograms of each box and of its ring
+    (``RING`` of its size around it): the share of the box's pixels whose colours the ring lacks.
+    Unlike the mean-colour distance it does not fall when a box gathers differently coloured parts
+    (a jogger's white top and dark trousers average to the kerb's grey)."""
+    if len(boxes) == 0:
+        return np.zeros(0)
+    bx, by, bw, bh = boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3]
+    hi, _ = _rect_sums(ii, bx, by, bx + bw, by + bh)
+    ho, _ = _rect_sums(ii, bx - RING * bw, by - RING * bh, bx + (1 + RING) * bw, by + (1 + RING) * bh)
+    hi, ho = hi.astype(np.float64), (ho - hi).astype(np.float64)
+    ni, no = hi.sum(axis=1), ho.sum(axis=1)
+    tv = np.maximum(hi / np.maximum(ni, 1)[:, None] - ho / np.maximum(no, 1)[:, None], 0.0).sum(axis=1)
+    return np.where((ni > 0) & (no > 0), tv, 0.0)
+
+
 def window_proposals(image_bgr: np.ndarray, x: float, y: float, generator: ProposalGenerator | None = None) -> np.ndarray:
     """Native-resolution proposals of click-centred windows (with or without the click) that are not
     cut by their window (a box on an inner window edge is part of something larger)."""
@@ -148,7 +199,7 @@ def _support(boxes: np.ndarray, pool: np.ndarray) -> np.ndarray:
     return out
 
 
-def merge_parts(image_bgr: np.ndarray, box: np.ndarray, score: float, support: float, proposals: np.ndarray,
+def merge_parts(image_bgr: np.ndarray, box: np.ndarray, support: float, proposals: np.ndarray,
                 x: float, y: float) -> tuple[np.ndarray, int]:
     """The best-scoring union of ``box`` with the proposals around it (the whole, not a part).
 
@@ -160,7 +211,8 @@ def merge_parts(image_bgr: np.ndarray, box: np.ndarray, score: float, support: f
     structure around a tiny target is found in more windows than the target), 0 where no part
     covers it, and the union's support is their mean -- the part's when the parts tile the union (a
     shirt band, the stripe above it, the shirt above that, the head and the trousers), less for boxes
-    at an angle, whose union is mostly neither.  The search is not greedy: a walker's shirt band
+    at an angle, whose union is mostly neither.  Its contrast is :func:`_hist_contrast` (the
+    chosen box is rescored with it: the unions compete with it on one scale).  The search is not greedy: a walker's shirt band
     plus the stripe above it is less of an object than the band, the whole figure more, so each
     step keeps the ``MERGE_BEAM`` best unions (each box once, by its best-scoring way), grown from
     the previous step's, for up to ``MAX_MERGES`` steps; the best-scoring box seen (``box`` itself
@@ -174,10 +226,12 @@ def merge_parts(image_bgr: np.ndarray, box: np.ndarray, score: float, support: f
     if not len(parts):
         return box, 0
     pa = parts[:, 2] * parts[:, 3]
+    ii = palette_integral(image_bgr)
+    score = support * float(_hist_contrast(ii, box[None])[0]) * float(_centredness(box[None], x, y)[0]) ** 2
     beam = [(box, support * box[2] * box[3])]  # a box, the sum over its pixels of their part's support
     best, merges = box, 0
     for step in range(1, MAX_MERGES + 1):
-        grown = [g for g in (_grow(image_bgr, bx, mass, parts, psup, pa, x, y) for bx, mass in beam) if g is not None]
+        grown = [g for g in (_grow(ii, bx, mass, parts, psup, pa, x, y) for bx, mass in beam) if g is not None]
         if not grown:
             break
         u, um, us = (np.concatenate(c) for c in zip(*grown))
@@ -190,7 +244,7 @@ def merge_parts(image_bgr: np.ndarray, box: np.ndarray, score: float, support: f
     return best, merges
 
 
-def _grow(image_bgr, bx, mass, parts, psup, pa, x, y):
+def _grow(ii, bx, mass, parts, psup, pa, x, y):
     """One growth step of ``bx`` (its support mass ``mass``): the unions with the parts that touch
     it, are not inside it and reach more than a pixel beyond it -> (unions, their masses, their
     scores), or None when no part does."""
@@ -211,7 +265,7 @@ def _grow(image_bgr, bx, mass, parts, psup, pa, x, y):
     x1, y1 = np.maximum(bx[0] + bx[2], p[:, 0] + p[:, 2]), np.maximum(bx[1] + bx[3], p[:, 1] + p[:, 3])
     u = np.stack([x0, y0, x1 - x0, y1 - y0], axis=1)
     umass = mass + psup[ok] * (pa[ok] - inter[ok])
-    us = umass / (u[:, 2] * u[:, 3]) * _lab_contrast(image_bgr, u) ** 0.25 * _centredness(u, x, y) ** 2
+    us = umass / (u[:, 2] * u[:, 3]) * _hist_contrast(ii, u) * _centredness(u, x, y) ** 2
     return u, umass, us
 
 
@@ -271,7 +325,7 @@ def click_start(image_bgr: np.ndarray | None, detections, x_px: float, y_px: flo
     if not score[k] > 0:  # every candidate is flat against its ring (or has the click on its border)
         return ClickStart(fallback_box(image_bgr, x, y), "fallback")
     pool = np.concatenate([props, dets[inside]]) if len(inside) else props
-    box, merges = merge_parts(image_bgr, cand[k].copy(), float(score[k]), float(support[k]), pool, x, y)
+    box, merges = merge_parts(image_bgr, cand[k].copy(), float(support[k]), pool, x, y)
     if merges:
         return ClickStart(box, "merged")
     if k < len(inside):
