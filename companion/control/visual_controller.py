@@ -160,6 +160,88 @@ class VisualController:
             self._state_last = None
             return self._level(t_s, "fallback", f"controller error: {e}")
 
+    def _attitude_thrust(self, a: np.ndarray, psi: float, psi_d: float, R_enu: np.ndarray, imu: ImuSample, height,
+                         info: dict, t_s: float) -> tuple[np.ndarray, float, float]:
+        """The body acceleration ``a`` to PX4's attitude setpoint and normalised thrust: the desired
+        force (level in stand-off, the paper's in paper mode), the altitude guard, the tilt limit;
+        -> (q_d, thrust_01, tau_d_N).  Tells the stand-off the forward acceleration commanded."""
+        cfg = self.cfg
+        if self.mode == "standoff":
+            f_d = law.desired_force_level(cfg.mass_kg, psi, a)
+        else:
+            f_d = law.desired_force(cfg.mass_kg, R_enu, a)
+        f_d = self._altitude_guard(f_d, imu, height, info)
+        f_lim = law.limit_force_tilt(f_d, math.radians(cfg.tilt_max_deg), mass_kg=cfg.mass_kg)
+        # the forward (heading) acceleration actually commanded, for the box-free speed bound
+        self.standoff.observe_accel(t_s, (math.cos(psi) * f_lim[0] + math.sin(psi) * f_lim[1]) / cfg.mass_kg)
+        tau_d = law.thrust_along_body_z(f_lim, R_enu)
+        thrust = law.normalized_thrust(tau_d, cfg.mass_kg, cfg.hover_thrust_01, cfg.thrust_min_01, cfg.thrust_max_01)
+        R_d = law.desired_rotation(f_lim, psi_d)
+        q_d = law.px4_attitude(R_d)
+        return q_d, thrust, tau_d
+
+    def _image_rates(self, p: np.ndarray, seq: int, t_s: float, dt: float | None, restart: bool, roll: float,
+                     theta_frd: float, gyro: np.ndarray, eps: float) -> tuple[float, float]:
+        """(de_w, de_h) = ds/dt - dp/dt: the box centre's rate by differencing (real dt, clipped,
+        low-passed; a new measurement's jump spread over the time since the previous one), the
+        setpoint's s_y rate from the gyro (0 on a derivative restart)."""
+        cfg = self.cfg
+        new_meas = self._seq_prev is not None and seq != self._seq_prev
+        if self._e_prev is None:
+            dp_x, dp_y = 0.0, 0.0
+        else:
+            # a new measurement's jump is spread over the time since the previous one (see doc)
+            dt_d = max(dt, t_s - self._t_meas) if (new_meas and self._t_meas is not None) else dt
+            rmax = cfg.image_rate_max_pxps
+            raw_x = _clip((float(p[0]) - self._e_prev[0]) / dt_d, -rmax, rmax) if dt_d > 0 else self._de[0]
+            raw_y = _clip((float(p[1]) - self._e_prev[1]) / dt_d, -rmax, rmax) if dt_d > 0 else self._de[1]
+            dp_x = law.filtered_derivative(0.0, raw_x * dt, self._de[0], dt, cfg.derivative_filter_s)
+            dp_y = law.filtered_derivative(0.0, raw_y * dt, self._de[1], dt, cfg.derivative_filter_s)
+        if self._seq_prev is None or new_meas:
+            self._t_meas = t_s
+        self._seq_prev = seq
+        self._e_prev, self._de = (float(p[0]), float(p[1])), (dp_x, dp_y)
+        ds_y = 0.0 if restart else law.setpoint_rate(self.camera, roll, theta_frd, gyro, eps)
+        return -dp_x, ds_y - dp_y
+
+    def _push(self, estimate: TargetEstimate, state, box: np.ndarray, t_s: float, sc: float, eps: float,
+              R_frd_ned: np.ndarray, height, info: dict) -> float:
+        """The forward push a_bar: coasting, the last tracked push fading; stand-off, the regulator's
+        (bounded so the box stays in the view of a camera that pitches with the push); paper mode,
+        the profile's constant push scaled by the timing bound.  Diagnostics go to ``info``."""
+        cfg = self.cfg
+        if state == TrackState.COASTING:
+            if self._state_last != TrackState.COASTING or self._coast_start is None:
+                self._coast_start = t_s - max(0.0, float(estimate.since_update_s))
+            t_coast = t_s - self._coast_start
+            a_bar = self._last_tracked[0] * math.exp(-t_coast / cfg.coast_decay_s)
+            info["t_coast_s"] = t_coast
+        else:
+            self._coast_start = None
+            if self.mode == "standoff":
+                mb = estimate.measured_box_xywh_px
+                mb = np.asarray(mb, dtype=float) if mb is not None else box
+                h_px = float(mb[3]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[3] > 0) else float(box[3])
+                key = estimate.frame_seq if estimate.frame_seq >= 0 else tuple(np.round(mb, 3))
+                w_px = float(mb[2]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[2] > 0) else None
+                d_g = None
+                if cfg.standoff.ground_range and float(box[1] + box[3]) < self.camera.height_px - 1.0:  # feet in the view
+                    d_g = ground_range_m(float(box[0] + 0.5 * box[2]), float(box[1] + box[3]), self.camera,
+                                         R_frd_ned, height[0])
+                a_bar, sinfo = self.standoff.step(t_s, h_px, key, w_px, bound_scale=sc, range_ground_m=d_g)
+                info.update(sinfo)
+                # a fixed camera pitches with the push: bound it so the box stays in the view
+                half_box = math.atan2(0.5 * float(box[3]), self.camera.fy_px)
+                th = (0.5 * self.camera.vertical_fov_rad() - half_box - math.radians(cfg.standoff.view_margin_deg)
+                      + math.radians(self.camera.mount_pitch_deg) - eps)  # the target sits mu - eps above the axis
+                a_view = GRAVITY_MPS2 * math.tan(max(th, math.radians(3.0)))
+                a_bar = min(a_bar, a_view)
+                info["a_view_max_mps2"] = a_view
+            else:
+                a_bar = cfg.pitch_accel_mps2 * sc
+                info["push_bound_mps2"] = a_bar
+        return a_bar
+
     def _step(self, estimate: TargetEstimate | None, imu: ImuSample, t_s: float) -> AttitudeThrust:
         cfg = self.cfg
         q = np.asarray(imu.q_frd_to_ned, dtype=float)
@@ -219,57 +301,12 @@ class VisualController:
         gains = self.gains if sc >= 1.0 else law.Gains(*(sc * g for g in (
             self.gains.kp_phi, self.gains.kd_phi, self.gains.kp_tau, self.gains.kd_tau, self.gains.kp_psi,
             self.gains.kd_psi)))
-        new_meas = self._seq_prev is not None and seq != self._seq_prev
-        if self._e_prev is None:
-            dp_x, dp_y = 0.0, 0.0
-        else:
-            # a new measurement's jump is spread over the time since the previous one (see doc)
-            dt_d = max(dt, t_s - self._t_meas) if (new_meas and self._t_meas is not None) else dt
-            rmax = cfg.image_rate_max_pxps
-            raw_x = _clip((float(p[0]) - self._e_prev[0]) / dt_d, -rmax, rmax) if dt_d > 0 else self._de[0]
-            raw_y = _clip((float(p[1]) - self._e_prev[1]) / dt_d, -rmax, rmax) if dt_d > 0 else self._de[1]
-            dp_x = law.filtered_derivative(0.0, raw_x * dt, self._de[0], dt, cfg.derivative_filter_s)
-            dp_y = law.filtered_derivative(0.0, raw_y * dt, self._de[1], dt, cfg.derivative_filter_s)
-        if self._seq_prev is None or new_meas:
-            self._t_meas = t_s
-        self._seq_prev = seq
-        self._e_prev, self._de = (float(p[0]), float(p[1])), (dp_x, dp_y)
-        ds_y = 0.0 if restart else law.setpoint_rate(self.camera, roll, theta_frd, gyro, eps)
-        de_w, de_h = -dp_x, ds_y - dp_y
+        de_w, de_h = self._image_rates(p, seq, t_s, dt, restart, roll, theta_frd, gyro, eps)
 
         # ---- forward push a_bar
         info: dict = {"timing_rate_hz": tb.rate_hz, "timing_latency_s": tb.latency_s, "timing_delay_s": tb.delay_s,
                       "timing_scale": sc}
-        if state == TrackState.COASTING:
-            if self._state_last != TrackState.COASTING or self._coast_start is None:
-                self._coast_start = t_s - max(0.0, float(estimate.since_update_s))
-            t_coast = t_s - self._coast_start
-            a_bar = self._last_tracked[0] * math.exp(-t_coast / cfg.coast_decay_s)
-            info["t_coast_s"] = t_coast
-        else:
-            self._coast_start = None
-            if self.mode == "standoff":
-                mb = estimate.measured_box_xywh_px
-                mb = np.asarray(mb, dtype=float) if mb is not None else box
-                h_px = float(mb[3]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[3] > 0) else float(box[3])
-                key = estimate.frame_seq if estimate.frame_seq >= 0 else tuple(np.round(mb, 3))
-                w_px = float(mb[2]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[2] > 0) else None
-                d_g = None
-                if cfg.standoff.ground_range and float(box[1] + box[3]) < self.camera.height_px - 1.0:  # feet in the view
-                    d_g = ground_range_m(float(box[0] + 0.5 * box[2]), float(box[1] + box[3]), self.camera,
-                                         R_frd_ned, height[0])
-                a_bar, sinfo = self.standoff.step(t_s, h_px, key, w_px, bound_scale=sc, range_ground_m=d_g)
-                info.update(sinfo)
-                # a fixed camera pitches with the push: bound it so the box stays in the view
-                half_box = math.atan2(0.5 * float(box[3]), self.camera.fy_px)
-                th = (0.5 * self.camera.vertical_fov_rad() - half_box - math.radians(cfg.standoff.view_margin_deg)
-                      + math.radians(self.camera.mount_pitch_deg) - eps)  # the target sits mu - eps above the axis
-                a_view = GRAVITY_MPS2 * math.tan(max(th, math.radians(3.0)))
-                a_bar = min(a_bar, a_view)
-                info["a_view_max_mps2"] = a_view
-            else:
-                a_bar = cfg.pitch_accel_mps2 * sc
-                info["push_bound_mps2"] = a_bar
+        a_bar = self._push(estimate, state, box, t_s, sc, eps, R_frd_ned, height, info)
         self._state_last = state
         self.a_theta = law.complementary_filter(self.a_theta, a_bar, cfg.beta)
 
@@ -303,18 +340,7 @@ class VisualController:
         else:
             self._last_tracked = (a_bar, float(a[1]), float(a[2]), yaw_off)
         self._a_corr = (float(a[1]), float(a[2]))
-        if self.mode == "standoff":
-            f_d = law.desired_force_level(cfg.mass_kg, psi, a)
-        else:
-            f_d = law.desired_force(cfg.mass_kg, R_enu, a)
-        f_d = self._altitude_guard(f_d, imu, height, info)
-        f_lim = law.limit_force_tilt(f_d, math.radians(cfg.tilt_max_deg), mass_kg=cfg.mass_kg)
-        # the forward (heading) acceleration actually commanded, for the box-free speed bound
-        self.standoff.observe_accel(t_s, (math.cos(psi) * f_lim[0] + math.sin(psi) * f_lim[1]) / cfg.mass_kg)
-        tau_d = law.thrust_along_body_z(f_lim, R_enu)
-        thrust = law.normalized_thrust(tau_d, cfg.mass_kg, cfg.hover_thrust_01, cfg.thrust_min_01, cfg.thrust_max_01)
-        R_d = law.desired_rotation(f_lim, psi_d)
-        q_d = law.px4_attitude(R_d)
+        q_d, thrust, tau_d = self._attitude_thrust(a, psi, psi_d, R_enu, imu, height, info, t_s)
         if not (np.all(np.isfinite(q_d)) and math.isfinite(thrust)):
             self._state_last = None
             return self._level(t_s, "fallback", "law produced a non-finite command", q)
