@@ -194,7 +194,9 @@ def _start_and_fly(args: argparse.Namespace, stop: StopSignals) -> int:
         return 2
     from companion.pipeline import StartupError, build_app
 
-    attach_operator = _import_operator()  # here, where a stop simply ends the process (not the app's budget)
+    # here, where a stop simply ends the process (not the app's budget); not at all when nothing uses it
+    operator_wanted = not args.no_operator or bool(args.record or profile.record.enabled)
+    attach_operator = _import_operator() if operator_wanted else None
     try:
         camera = open_camera_source(profile.camera.source if args.camera is None else args.camera, profile.camera)
         app = build_app(profile, camera=camera, prompt=args.prompt, connect_url=args.connect, handle_signals=False)
