@@ -150,3 +150,33 @@ def test_a_click_on_a_figure_of_stacked_parts_starts_on_the_whole_figure(seed):
     st = click_start(img, None, cx, cy)
     assert st.box_xywh_px is not None and _contains(st.box_xywh_px, cx, cy)
     assert _iou(st.box_xywh_px, [x, y, w, h]) >= 0.7, (st, (x, y, w, h))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_figure_whose_parts_out_contrast_it_starts_on_the_whole_figure(seed):
+    """The simulator's runner at seed 5: a red shirt cut by a thin cyan stripe, dark-teal trousers,
+    the head against a dark tree line above the horizon, clicked at his centre (on the shirt band
+    under the stripe).  The band's own ring (25 % of its 16 px height: the stripe and the trousers'
+    top) has none of its colour, while the whole runner's ring of trees shared a 12-colour palette
+    bin with his trousers, and every union on the way to him was off the click's centre: the start
+    was the 37x16 band (lockstep flights at seed 5 tracked a third of the time in all five outdoor
+    scenarios)."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((544, 960, 3))
+    img[:166] = (235, 200, 150)  # sky
+    img[166:206] = (40, 85, 55)  # trees up to the horizon
+    img[206:212] = (180, 190, 165)  # haze on the horizon
+    img[212:] = (58, 120, 70)  # lawn
+    img[166:] += rng.normal(0, 8, (544 - 166, 960, 3))
+    img = cv2.GaussianBlur(np.clip(img, 0, 255).astype(np.uint8), (5, 5), 0)
+    x, y, w, h = 463, 203, 34, 130
+    shirt = np.clip((np.array([23, 30, 156]) + rng.integers(-10, 10, 3)) * rng.uniform(0.95, 1.05), 0, 255)
+    bands = [(0.0, 0.05, (34, 42, 55)), (0.05, 0.18, (94, 118, 156)), (0.18, 0.41, shirt), (0.41, 0.44, (155, 149, 62)),
+             (0.44, 0.56, shirt), (0.56, 1.0, (67, 77, 17))]
+    for a, b, c in bands:
+        inset = w // 4 if b <= 0.18 else 0  # the head is narrower than the body
+        img[y + int(a * h):y + int(b * h), x + inset:x + w - inset] = c
+    cx, cy = x + w / 2, y + h / 2
+    st = click_start(img, None, cx, cy)
+    assert st.box_xywh_px is not None and _contains(st.box_xywh_px, cx, cy)
+    assert _iou(st.box_xywh_px, [x, y, w, h]) >= 0.7, (st, (x, y, w, h))

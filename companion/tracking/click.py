@@ -29,7 +29,7 @@ a neighbour or the background.  Here:
    most the chosen box's; 0 where no part covers it), and that its contrast (and the chosen box's,
    against which the unions compete) is the colour *distribution*'s, not the mean colour's: the
    share of its pixels whose colours its ring lacks (total variation between the palette
-   histograms of box and ring, the frame's colours as 12 k-means centres).  A whole gathers parts
+   histograms of box and ring, the frame's colours as 24 k-means centres).  A whole gathers parts
    of different colours, whose mean can be the ground's (a jogger's white top over dark trousers
    averages to the kerb's grey: Jogging-1@102 started on a 22x61 trousers-and-torso union), while
    none of them is in its ring of ground.  Its centredness is its own (a click at a walker's centre
@@ -65,7 +65,10 @@ FALLBACK_STEP = 2.0 ** (1.0 / 3.0)
 FALLBACK_ASPECTS = (0.5, 1.0, 2.0)  # w / h
 MAX_MERGES = 8  # a bound on the growth steps per click (cost)
 MERGE_BEAM = 4  # the unions kept per growth step (cost)
-PALETTE_COLOURS = 12  # the frame's colours as this many k-means centres: the union contrast's histogram bins
+# the frame's colours as this many k-means centres: the union contrast's histogram bins (12 put a
+# dark-teal garment and dark foliage in one bin: the simulator's runner, seed 5, lost to its own
+# shirt band because his trousers' colour filled his ring of trees)
+PALETTE_COLOURS = 24
 PALETTE_SAMPLES = 4096  # pixels (a regular grid) the palette is fitted on (cost)
 PALETTE_ITERATIONS = 8  # Lloyd steps (cost)
 
@@ -151,21 +154,27 @@ def palette_integral(image_bgr: np.ndarray) -> np.ndarray:
             if (lbl == k).any():
                 c[k] = pts[lbl == k].mean(axis=0)
     lbl = (-2 * lab.reshape(-1, 3) @ c.T + (c ** 2).sum(axis=1)).argmin(axis=1).reshape(H, W)
-    ii = np.zeros((H + 1, W + 1, PALETTE_COLOURS), np.int32)
-    ii[1:, 1:] = (lbl[..., None] == np.arange(PALETTE_COLOURS)).astype(np.int32).cumsum(axis=0).cumsum(axis=1)
+    ii = np.empty((H + 1, W + 1, PALETTE_COLOURS), np.int32)
+    for k in range(PALETTE_COLOURS):  # cv2.integral per colour: a third of numpy's two cumsums' time
+        ii[..., k] = cv2.integral((lbl == k).view(np.uint8), sdepth=cv2.CV_32S)
     return ii
 
 
 def _hist_contrast(ii: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """Total-variation distance (0..1) between the palette histograms of each box and of its ring
-    (``RING`` of its size around it): the share of the box's pixels whose colours the ring lacks.
-    Unlike the mean-colour distance it does not fall when a box gathers differently coloured parts
-    (a jogger's white top and dark trousers average to the kerb's grey)."""
+    (``RING`` of its longer side wide on every side): the share of the box's pixels whose colours
+    the ring lacks.  Unlike the mean-colour distance it does not fall when a box gathers differently
+    coloured parts (a jogger's white top and dark trousers average to the kerb's grey).  The ring is
+    as wide above and below a box as beside it: "around" does not depend on the box's shape, and a
+    ring 25 % of a flat part's height sees only the thin stripes next to it, not the same shirt just
+    beyond them (the simulator's runner: a 37x16 shirt band between a 4 px stripe and the trousers
+    had no colour in common with its 4 px ring, so it out-scored the whole runner)."""
     if len(boxes) == 0:
         return np.zeros(0)
     bx, by, bw, bh = boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3]
+    r = RING * np.maximum(bw, bh)  # isotropic: a flat band's ring is not 25 % of its height thin
     hi, _ = _rect_sums(ii, bx, by, bx + bw, by + bh)
-    ho, _ = _rect_sums(ii, bx - RING * bw, by - RING * bh, bx + (1 + RING) * bw, by + (1 + RING) * bh)
+    ho, _ = _rect_sums(ii, bx - r, by - r, bx + bw + r, by + bh + r)
     hi, ho = hi.astype(np.float64), (ho - hi).astype(np.float64)
     ni, no = hi.sum(axis=1), ho.sum(axis=1)
     tv = np.maximum(hi / np.maximum(ni, 1)[:, None] - ho / np.maximum(no, 1)[:, None], 0.0).sum(axis=1)
@@ -214,9 +223,13 @@ def merge_parts(image_bgr: np.ndarray, box: np.ndarray, support: float, proposal
     at an angle, whose union is mostly neither.  Its contrast is :func:`_hist_contrast` (the
     chosen box is rescored with it: the unions compete with it on one scale).  The search is not greedy: a walker's shirt band
     plus the stripe above it is less of an object than the band, the whole figure more, so each
-    step keeps the ``MERGE_BEAM`` best unions (each box once, by its best-scoring way), grown from
-    the previous step's, for up to ``MAX_MERGES`` steps; the best-scoring box seen (``box`` itself
-    included) is returned with the number of steps to it."""
+    step keeps the ``MERGE_BEAM`` best unions (each box once, by its best way), grown from the
+    previous step's, for up to ``MAX_MERGES`` steps; the best-scoring box seen (``box`` itself
+    included) is returned with the number of steps to it.  The beam ranks unions by support x
+    contrast, without the centredness: a whole centred on the click is reached through unions that
+    are not (a runner clicked at his middle grows by his upper half before his legs, and that union's
+    centre is a quarter of his height above the click), so centredness judges the unions, not the
+    steps to them."""
     if not len(proposals):
         return box, 0
     parts = np.unique(proposals, axis=0)
@@ -234,20 +247,21 @@ def merge_parts(image_bgr: np.ndarray, box: np.ndarray, support: float, proposal
         grown = [g for g in (_grow(ii, bx, mass, parts, psup, pa, x, y) for bx, mass in beam) if g is not None]
         if not grown:
             break
-        u, um, us = (np.concatenate(c) for c in zip(*grown))
-        order = np.argsort(-us, kind="stable")
-        _, first = np.unique(np.round(u[order], 3), axis=0, return_index=True)  # a box's best-scoring way
+        u, um, us, uk = (np.concatenate(c) for c in zip(*grown))
+        order = np.argsort(-uk, kind="stable")
+        _, first = np.unique(np.round(u[order], 3), axis=0, return_index=True)  # a box's best-ranked way
         first = order[np.sort(first)][:MERGE_BEAM]
         beam = [(u[i], float(um[i])) for i in first]
-        if us[first[0]] > score:
-            best, score, merges = u[first[0]], float(us[first[0]]), step
+        j = int(np.argmax(us))
+        if us[j] > score:
+            best, score, merges = u[j], float(us[j]), step
     return best, merges
 
 
 def _grow(ii, bx, mass, parts, psup, pa, x, y):
     """One growth step of ``bx`` (its support mass ``mass``): the unions with the parts that touch
     it, are not inside it and reach more than a pixel beyond it -> (unions, their masses, their
-    scores), or None when no part does."""
+    scores, their beam ranks), or None when no part does."""
     ba = bx[2] * bx[3]
     ix = np.clip(np.minimum(bx[0] + bx[2], parts[:, 0] + parts[:, 2]) - np.maximum(bx[0], parts[:, 0]), 0, None)
     iy = np.clip(np.minimum(bx[1] + bx[3], parts[:, 1] + parts[:, 3]) - np.maximum(bx[1], parts[:, 1]), 0, None)
@@ -265,8 +279,8 @@ def _grow(ii, bx, mass, parts, psup, pa, x, y):
     x1, y1 = np.maximum(bx[0] + bx[2], p[:, 0] + p[:, 2]), np.maximum(bx[1] + bx[3], p[:, 1] + p[:, 3])
     u = np.stack([x0, y0, x1 - x0, y1 - y0], axis=1)
     umass = mass + psup[ok] * (pa[ok] - inter[ok])
-    us = umass / (u[:, 2] * u[:, 3]) * _hist_contrast(ii, u) * _centredness(u, x, y) ** 2
-    return u, umass, us
+    uk = umass / (u[:, 2] * u[:, 3]) * _hist_contrast(ii, u)  # the beam's rank: support x contrast
+    return u, umass, uk * _centredness(u, x, y) ** 2, uk
 
 
 def fallback_box(image_bgr: np.ndarray, x: float, y: float) -> np.ndarray:
