@@ -79,6 +79,9 @@ class ImuSample:
     z_ned_m: float | None = None
     vz_ned_mps: float | None = None
     distance_bottom_m: float | None = None
+    # PX4's horizontal velocity (north, east; None: not reported or stale): the motion range's travel
+    vx_ned_mps: float | None = None
+    vy_ned_mps: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gyro_frd_radps", _readonly(np.asarray(self.gyro_frd_radps, dtype=float)))

@@ -185,3 +185,98 @@ def test_motion_range_needs_our_speed_and_a_prior_height():
     assert prof.controller.standoff.motion_range
     with pytest.raises(ProfileError):
         prof.with_overrides({"controller.standoff.speed_model_leak_per_s": 0.0})
+
+
+def _approach(r, d0_m, box, ground, velocity: bool, drag_per_s: float = 0.0, n: int = 60 * 30):
+    """Fly the regulator's push at 60 Hz on a static target from d0_m: ``box(d)`` -> (h_px, w_px),
+    ``ground(d)`` -> its ground range or None; ``velocity``: PX4's closing speed observed (else the
+    regulator has its speed model alone); the vehicle's own drag ``drag_per_s``.  -> final d."""
+    d, v = d0_m, 0.0
+    for i in range(n):
+        t = i / 60
+        if velocity:
+            r.observe_closing_speed(t, v)
+        h, w = box(d)
+        a, _ = r.step(t, h, i, w_px=w, range_ground_m=ground(d))
+        r.observe_accel(t, a)
+        v += (a - drag_per_s * v) / 60
+        d -= v / 60
+        assert d > 0.3, "flew into the target"
+    return d
+
+
+def test_the_motion_range_travels_by_pxs_velocity_not_the_speed_model():
+    """A box stuck on a third of a static target, a vehicle with more drag than the speed model's
+    leak (the model over-reads our speed and our travel, so the motion range reads long): with
+    PX4's velocity the approach stops within 25 % of the stand-off, closer to it than on the model."""
+    cfg = IND.model_copy(update={"accel_filter_s": 0.0, "ground_range": False, "carry_ground_range": False})
+    d_star = 520.0 * cfg.assumed_target_height_m / (cfg.target_height_frac * 544)
+    part = (lambda d: (520.0 / d / 3.0, None))
+    final = {v: _approach(_reg(cfg), 2.0 * d_star, part, lambda d: None, v, drag_per_s=0.6) / d_star
+             for v in (False, True)}
+    assert 0.75 < final[True] < 1.25 and abs(final[True] - 1.0) < abs(final[False] - 1.0), final
+
+
+def test_carried_range_of_a_static_target_from_earlier_readings():
+    """Ground readings (5 % noise, one 0.2 s outlier at half the range) while flying 1 m/s from
+    8 m, then none: the carried range keeps reading the range now from our travel alone."""
+    from companion.control.ranging import CarriedRange
+
+    rng = np.random.default_rng(1)
+    c = CarriedRange(3.0)
+    for i in range(300):  # 5 s at 60 Hz
+        t = i / 60
+        d = 8.0 - t
+        c.add(t, t, 0.5 * d if 120 <= i < 132 else d * (1.0 + 0.05 * rng.normal()))
+    assert abs(c.range_m(6.0) - 2.0) < 0.25 and math.isnan(CarriedRange(3.0).range_m(0.0))
+    c.reset()
+    assert math.isnan(c.range_m(6.0))
+
+
+def test_carried_range_stops_the_approach_when_the_box_stops_ranging():
+    """The box holds the whole target (its bottom on the floor: ground range) until 1.6 x the
+    stand-off, then its scale freezes on a part (no growth, its bottom reading ever farther): every
+    live reading says "far" and the approach goes on into the target; the range carried from the
+    earlier ground readings stops it within 25 % of the stand-off."""
+    cfg = IND.model_copy(update={"accel_filter_s": 0.0})
+    d_star = 520.0 * cfg.assumed_target_height_m / (cfg.target_height_frac * 544)
+    d_freeze = 1.6 * d_star
+
+    def box(d):
+        h = 520.0 / max(d, d_freeze)
+        return h, 0.5 * h
+
+    def ground(d):
+        return d if d > d_freeze else 2.0 * d_freeze
+
+    import pytest
+
+    with pytest.raises(AssertionError, match="flew into"):
+        _approach(_reg(cfg.model_copy(update={"carry_ground_range": False})), 3.0 * d_star, box, ground, True)
+    assert 0.75 < _approach(_reg(cfg), 3.0 * d_star, box, ground, True) / d_star < 1.25
+
+
+def test_a_part_box_held_is_followed_with_a_carried_range():
+    """The box holds the whole target (aspect 2) until 2 x the stand-off, then a square part of it
+    for good: braking on the part (a vehicle with drag) stops short for the rest of the flight; with the range carried
+    from the whole box's ground readings the part is followed after aspect_ref_s and the approach
+    stops within 25 % of the stand-off."""
+    cfg = IND.model_copy(update={"accel_filter_s": 0.0})
+    d_star = 520.0 * cfg.assumed_target_height_m / (cfg.target_height_frac * 544)
+    d_part = 2.0 * d_star
+    state = {"part": False}
+
+    def box(d):
+        state["part"] = state["part"] or d < d_part
+        h = 520.0 / d
+        return (0.4 * h, 0.4 * h) if state["part"] else (h, 0.5 * h)
+
+    def ground(d):
+        return None if state["part"] else d
+
+    final = {}
+    for carry in (False, True):
+        state["part"] = False
+        final[carry] = _approach(_reg(cfg.model_copy(update={"carry_ground_range": carry})), 4.0 * d_star, box,
+                                 ground, True, drag_per_s=0.6) / d_star
+    assert final[False] > 1.6 and 0.75 < final[True] < 1.25, final

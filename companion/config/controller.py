@@ -40,6 +40,10 @@ class StandoffConfig(_Section):
                                 # in the distance flown (the closer reading brakes: a box stuck on a part grows
                                 # with the target's).  Needs assumed_target_height_m and speed_model_leak_per_s
     motion_range_window_s: Pos = 3.0  # the travel / box-height fit's window
+    carry_ground_range: bool = False  # a static target: each ground range (median over motion_range_window_s), carried
+                                      # forward by the distance flown towards it since (PX4's velocity), is a reading
+                                      # now, and so is the closest of them; with one, a part box held implausible for
+                                      # aspect_ref_s is followed.  Needs ground_range and motion_range
 
     @model_validator(mode="after")
     def _ranges_need_their_inputs(self) -> "StandoffConfig":
@@ -47,6 +51,8 @@ class StandoffConfig(_Section):
             raise ValueError("ground_range needs assumed_target_height_m > 0 (the stand-off in metres)")
         if self.motion_range and not (self.assumed_target_height_m > 0.0 and self.speed_model_leak_per_s > 0.0):
             raise ValueError("motion_range needs assumed_target_height_m > 0 and speed_model_leak_per_s > 0 (our speed)")
+        if self.carry_ground_range and not (self.ground_range and self.motion_range):
+            raise ValueError("carry_ground_range needs ground_range (the readings) and motion_range (a static target)")
         return self
 
 

@@ -58,3 +58,39 @@ class MotionRange:
             return math.nan
         xm, ym, slope = self._fit
         return max((ym + slope * (s_now_m - xm)) / -slope, MOTION_RANGE_D_MIN_M)
+
+
+class CarriedRange:
+    """The range to a static target from its earlier readings: one taken at travel s_k (the distance
+    flown towards the target) is d_k - (s - s_k) at travel s, so every reading carried forward by
+    our travel since is a reading now, and the closest of them, D - s with D = min over time of
+    the readings' d + s, brakes.  Each d + s is the median over the last ``window_s`` (readings
+    spanning at least half of it), so that a box bottom off for a moment (an outlier) is not kept for the
+    rest of the flight.  It keeps ranging when the box no longer can (a part of the target, its
+    scale frozen: corridor seed 8 flew into the bin on readings that all said "far")."""
+
+    def __init__(self, window_s: float):
+        self.window_s = float(window_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self.samples: deque = deque()  # (t_s, d_m + s_m)
+        self.d_plus_s_min_m = math.inf
+
+    @property
+    def ready(self) -> bool:
+        return math.isfinite(self.d_plus_s_min_m)
+
+    def add(self, t_s: float, s_m: float, d_m: float) -> None:
+        if not (math.isfinite(d_m) and d_m > 0.0 and math.isfinite(s_m)):
+            return
+        self.samples.append((t_s, d_m + s_m))
+        while self.samples and self.samples[0][0] < t_s - self.window_s:
+            self.samples.popleft()
+        if t_s - self.samples[0][0] >= 0.5 * self.window_s:
+            self.d_plus_s_min_m = min(self.d_plus_s_min_m, float(np.median([x for _, x in self.samples])))
+
+    def range_m(self, s_now_m: float) -> float:
+        if not self.ready:
+            return math.nan
+        return max(self.d_plus_s_min_m - s_now_m, MOTION_RANGE_D_MIN_M)

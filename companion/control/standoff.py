@@ -57,8 +57,24 @@ Robustness to a loose, jumpy detector (beyond the first version; each off at its
   (the tracker's scale frozen: corridor seed 2, IoU 0.09, 48 px where the bin was 366 px) reads far
   by its size and by its bottom, and the approach crept on to 1.6 m of a ~3 m stand-off; but the
   part grows with our approach as the whole does.  :class:`MotionRange` fits 1/h against the
-  distance we flew (the integral of v_model) and reads d = (1/h) / (-slope); the regulator takes
-  the closest of the readings.
+  distance we flew towards the target and reads d = (1/h) / (-slope); the regulator takes the
+  closest of the readings.  The distance flown is PX4's velocity along the line of sight to the
+  box's centre, integrated (``observe_closing_speed``); without PX4's velocity, the integral of
+  v_model.  v_model is a deliberately high speed (its leak is below the drag, for the speed bound):
+  as travel it over-reads our approach, and the range with it (d scales with s), so the approach
+  went on inside the stand-off (corridor seed 8: 12.2 m of travel for 9.8 m flown; seed 2 stopped
+  at 2.2 m of ~3.2 m);
+* ``carry_ground_range`` (a static target, PX4's velocity): :class:`ranging.CarriedRange`, every
+  ground reading of the whole box (its farthest, the bottom ``size_noise_px`` higher: a far
+  reading errs by metres per pixel, and carrying the readings themselves stopped corridor seeds 3
+  and 4 at 4.3 / 4.5 m of a ~3.4 m stand-off) carried forward by the distance flown since, the
+  closest of them a reading now: it still ranges when the box no longer can (its scale frozen on a
+  part, all readings "far": corridor seed 8 flew into the bin).  With such a reading, a box of implausible
+  aspect held for ``aspect_ref_s`` is followed (a part the tracker keeps), no longer braked on for
+  the rest of the flight (corridor seed 6 hovered 8 m short).  With PX4's velocity (motion_range),
+  the growth rate the damping uses is at least PX4's closing speed over the closest reading's range:
+  a frozen box reads no growth, and the approach on the carried range alone swung through the
+  stand-off (0.2-1.6 x of it in tests/test_control_standoff.py).
 """
 
 from __future__ import annotations
@@ -67,7 +83,7 @@ import math
 
 import numpy as np
 
-from companion.control.ranging import MotionRange
+from companion.control.ranging import CarriedRange, MotionRange
 
 RHO_GAIN_MIN = 0.5
 # the growth-rate feed-forward's guards: a box that fills the view (d_hat -> 0) or a wild rate
@@ -162,8 +178,13 @@ class StandoffRegulator:
         self.v_model = 0.0  # integral of the commanded forward acceleration (m/s), see observe_accel
         self.a_fwd_mps2 = 0.0  # the newest commanded forward acceleration (the size filter's feed-forward)
         self._t_acc: float | None = None
-        self.travel_m = 0.0  # the integral of v_model: how far we flew forwards (the motion range's s)
+        self.travel_m = 0.0  # the integral of v_model: how far we flew forwards (without PX4's velocity)
+        self.closed_m = 0.0  # the integral of PX4's velocity along the line of sight (the motion range's s)
+        self._v_close: float | None = None  # the newest closing speed PX4's velocity gave (None: none reported)
+        self._t_close: float | None = None
+        self._travel_source: str | None = None  # which travel the motion range's window holds
         self.motion = MotionRange(cfg.motion_range_window_s)
+        self.carried = CarriedRange(cfg.motion_range_window_s)
         self.reset()
 
     def reset(self) -> None:
@@ -175,6 +196,8 @@ class StandoffRegulator:
         self._log_aspect_ref: float | None = None
         self._implausible = False
         self.motion.reset()  # a re-acquired box may hold another part of the target
+        self.carried.reset()  # ... or another object
+        self._t_implausible: float | None = None  # since when the box's aspect has been implausible
 
     def observe_accel(self, t_s: float, a_fwd_mps2: float) -> None:
         """The forward (heading-frame) acceleration the controller commanded at t_s, after its limits:
@@ -191,6 +214,27 @@ class StandoffRegulator:
                 self.v_model *= math.exp(-leak * dt)
         self._t_acc = t_s
 
+    def observe_closing_speed(self, t_s: float, v_close_mps: float | None) -> None:
+        """PX4's velocity along the line of sight to the target at t_s (m/s, + closing; None: PX4
+        reports no velocity, or there is no line of sight): integrated (trapezoid) into closed_m,
+        the motion range's travel while it keeps coming."""
+        if v_close_mps is None or not math.isfinite(v_close_mps):
+            self._v_close = self._t_close = None
+            self.carried.reset()  # its readings were carried by closed_m, which now misses our travel
+            return
+        if self._v_close is not None and self._t_close is not None and t_s > self._t_close:
+            self.closed_m += (t_s - self._t_close) * 0.5 * (self._v_close + float(v_close_mps))
+        self._v_close, self._t_close = float(v_close_mps), t_s
+
+    def _travel(self) -> float:
+        """The motion range's s: closed_m while PX4's velocity comes, else the speed model's travel_m;
+        a change of source restarts the fit (the two integrals do not share an origin)."""
+        source = "px4" if self._v_close is not None else "model"
+        if source != self._travel_source:
+            self.motion.reset()
+            self._travel_source = source
+        return self.closed_m if source == "px4" else self.travel_m
+
     def _aspect_plausible(self, t_s: float, h_px: float, w_px: float | None) -> bool:
         c = self.cfg
         if c.aspect_tol <= 0.0 or w_px is None or not (w_px > 0.0 and h_px > 0.0):
@@ -203,6 +247,15 @@ class StandoffRegulator:
         if ok:  # follow slow viewpoint changes with plausible boxes only
             k = min(1.0, max(0.0, t_s - self._t_aspect) / c.aspect_ref_s)
             self._log_aspect_ref += k * (la - self._log_aspect_ref)
+            self._t_implausible = None
+        elif self._t_implausible is None:
+            self._t_implausible = t_s
+        elif c.carry_ground_range and self.carried.ready and t_s - self._t_implausible >= c.aspect_ref_s:
+            # the tracker has held this part for aspect_ref_s: follow it -- its size reads far, but the
+            # range carried from the whole box's ground readings stops the approach (corridor seed 6
+            # hovered 8 m short, braking on a part for the rest of the flight)
+            self._log_aspect_ref, self._t_implausible, ok = la, None, True
+            self.motion.reset()  # another part: another line of 1/h
         self._t_aspect = t_s
         return ok
 
@@ -218,13 +271,44 @@ class StandoffRegulator:
         d_hat = self.fy_px * H / math.exp(float(f.x[0]))
         return self.a_fwd_mps2 / max(d_hat, D_FF_MIN_M) + eta * eta
 
+    def _closest_reading(self, t_s: float, rho_size: float, range_ground_m: float | None,
+                         range_ground_far_m: float | None = None) -> tuple:
+        """rho (= d*/d) of the closest range reading: the size's, the ground's, the motion range's and
+        the carried one's, each where configured and available -> (rho, rho_ground, d_motion_m,
+        d_carried_m); feeds the carried range with this step's ground reading."""
+        c = self.cfg
+        d_star_m = self.fy_px * c.assumed_target_height_m / self.h_star_px  # the stand-off in metres (prior height)
+        rho_ground = math.nan
+        if c.ground_range and range_ground_m is not None and range_ground_m > 0.0 and c.assumed_target_height_m > 0.0:
+            rho_ground = d_star_m / range_ground_m
+        # the closer of the two readings: a box cut short (head or feet missed) reads "far" by size
+        # but not by where its bottom meets the ground; a box cut at the bottom reads far by both
+        rho = max(rho_size, rho_ground) if math.isfinite(rho_ground) else rho_size
+        d_m = math.nan
+        if c.motion_range and c.assumed_target_height_m > 0.0:
+            d_m = self.motion.range_m(self._travel())
+            if math.isfinite(d_m):
+                rho = max(rho, d_star_m / d_m)
+        d_carried = math.nan
+        if c.carry_ground_range and self._v_close is not None:  # carried by PX4's velocity only (module doc)
+            if math.isfinite(rho_ground) and not self._implausible:  # a ground reading of the whole box
+                # carried: the farthest the reading may be -- a carried error stays for the flight, and
+                # the nearest readings are the sharpest (a pixel is metres far away, centimetres near)
+                far = range_ground_m if range_ground_far_m is None else range_ground_far_m
+                self.carried.add(t_s, self.closed_m, float(far))
+            d_carried = self.carried.range_m(self.closed_m)
+            if math.isfinite(d_carried):
+                rho = max(rho, d_star_m / d_carried)
+        return rho, rho_ground, d_m, d_carried
+
     def step(self, t_s: float, h_px: float, key, w_px: float | None = None, bound_scale: float = 1.0,
-             range_ground_m: float | None = None) -> tuple[float, dict]:
+             range_ground_m: float | None = None, range_ground_far_m: float | None = None) -> tuple[float, dict]:
         """``h_px``: the newest measured box height; ``key`` changes when it is a new measurement
         (the frame sequence number): otherwise the filter only predicts.  ``bound_scale`` (0..1,
         :mod:`companion.control.timing`) scales the push bound and the closing-speed bounds.
         ``range_ground_m``: the flat-ground range to the box's bottom (:func:`ground_range_m`), read
-        only with ``ground_range`` on (see the module doc)."""
+        only with ``ground_range`` on (see the module doc); ``range_ground_far_m``: the same with the
+        bottom ``size_noise_px`` higher, the one ``carry_ground_range`` carries (default: the reading)."""
         c = self.cfg
         v_max = c.speed_max_mps * bound_scale
         a_max = self.accel_max_mps2 * bound_scale
@@ -255,25 +339,19 @@ class StandoffRegulator:
             else:
                 self.filter.update(t_s, h_px, c.size_noise_px, c.size_noise_rel, u)
                 if c.motion_range:
-                    self.motion.add(t_s, self.travel_m, h_px)
+                    self.motion.add(t_s, self._travel(), h_px)
         else:
             self.filter.predict(t_s, u)
         h = math.exp(float(self.filter.x[0]))
         eta = float(self.filter.x[1])
         rho_size = h / self.h_star_px
-        rho_ground = math.nan
-        if c.ground_range and range_ground_m is not None and range_ground_m > 0.0 and c.assumed_target_height_m > 0.0:
-            # the stand-off range the size regulator aims at, in metres (the prior height at h*)
-            rho_ground = self.fy_px * c.assumed_target_height_m / self.h_star_px / range_ground_m
-        # the closer of the two readings: a box cut short (head or feet missed) reads "far" by size
-        # but not by where its bottom meets the ground; a box cut at the bottom reads far by both
-        rho = max(rho_size, rho_ground) if math.isfinite(rho_ground) else rho_size
-        rho_motion = math.nan
-        if c.motion_range and c.assumed_target_height_m > 0.0:
-            d_m = self.motion.range_m(self.travel_m)
-            if math.isfinite(d_m):
-                rho_motion = self.fy_px * c.assumed_target_height_m / self.h_star_px / d_m
-                rho = max(rho, rho_motion)
+        rho, rho_ground, d_m, d_carried = self._closest_reading(t_s, rho_size, range_ground_m, range_ground_far_m)
+        if c.motion_range and self._v_close is not None and c.assumed_target_height_m > 0.0:
+            # a static target closes at PX4's speed over its range: the faster of that rate (at the
+            # closest reading) and the box's damps -- a box that stopped growing (its scale frozen)
+            # reads no closing rate at all, and the approach on the carried range swung through it
+            d_closest_m = self.fy_px * c.assumed_target_height_m / self.h_star_px / rho
+            eta = max(eta, self._v_close / max(d_closest_m, D_FF_MIN_M))
         rho = max(rho, 1.0 / (1.0 + c.range_error_max))
         e = 1.0 / rho - 1.0
         lam = c.gain_size_mps2 / max(c.gain_rate_mps, 1e-6)
@@ -306,6 +384,7 @@ class StandoffRegulator:
             a = self._a + k * (a - self._a)
         self._a, self._t = a, t_s
         info = {"standoff_rho": rho, "standoff_rho_size": rho_size, "standoff_rho_ground": rho_ground,
+                "range_motion_m": d_m, "motion_travel_source": self._travel_source, "range_carried_m": d_carried,
                 "range_ground_m": range_ground_m if range_ground_m is not None else math.nan,
                 "standoff_e": e, "eta_1ps": eta,
                 "ttc_s": (1.0 / eta) if eta > 1e-6 else math.inf, "closing_speed_mps": v_hat, "eta_ref_1ps": eta_ref,

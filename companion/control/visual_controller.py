@@ -114,6 +114,7 @@ class VisualController:
         self.standoff.reset()
         if math.isfinite(t_s):
             self.standoff.observe_accel(t_s, 0.0)  # level: no forward acceleration commanded
+            self.standoff.observe_closing_speed(t_s, None)  # and no line of sight
         return AttitudeThrust(t_s=float(t_s) if math.isfinite(t_s) else 0.0,
                               q_frd_to_ned=quat_from_euler_zyx(0.0, 0.0, yaw),
                               thrust_01=float(self.cfg.hover_thrust_01), source=source,
@@ -204,12 +205,25 @@ class VisualController:
         ds_y = 0.0 if restart else law.setpoint_rate(self.camera, roll, theta_frd, gyro, eps)
         return -dp_x, ds_y - dp_y
 
+    def _closing_speed(self, box: np.ndarray, R_frd_ned: np.ndarray, imu: ImuSample) -> float | None:
+        """PX4's velocity along the ray through the box's centre (m/s, + towards it): a static
+        target's range shrinks at this rate.  None when PX4 reports no full velocity."""
+        v = (getattr(imu, "vx_ned_mps", None), getattr(imu, "vy_ned_mps", None), getattr(imu, "vz_ned_mps", None))
+        if any(x is None or not math.isfinite(x) for x in v):
+            return None
+        cam = self.camera
+        ray = R_frd_ned @ cam.R_cam_to_frd @ np.array([(float(box[0] + 0.5 * box[2]) - cam.cx_px) / cam.fx_px,
+                                                      (float(box[1] + 0.5 * box[3]) - cam.cy_px) / cam.fy_px, 1.0])
+        return float(np.dot(np.asarray(v, dtype=float), ray) / np.linalg.norm(ray))
+
     def _push(self, estimate: TargetEstimate, state, box: np.ndarray, t_s: float, sc: float, eps: float,
-              R_frd_ned: np.ndarray, height, info: dict) -> float:
+              R_frd_ned: np.ndarray, height, info: dict, imu: ImuSample) -> float:
         """The forward push a_bar: coasting, the last tracked push fading; stand-off, the regulator's
         (bounded so the box stays in the view of a camera that pitches with the push); paper mode,
         the profile's constant push scaled by the timing bound.  Diagnostics go to ``info``."""
         cfg = self.cfg
+        if self.mode == "standoff" and cfg.standoff.motion_range:  # the motion range's travel, every tick
+            self.standoff.observe_closing_speed(t_s, self._closing_speed(box, R_frd_ned, imu))
         if state == TrackState.COASTING:
             if self._state_last != TrackState.COASTING or self._coast_start is None:
                 self._coast_start = t_s - max(0.0, float(estimate.since_update_s))
@@ -224,11 +238,15 @@ class VisualController:
                 h_px = float(mb[3]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[3] > 0) else float(box[3])
                 key = estimate.frame_seq if estimate.frame_seq >= 0 else tuple(np.round(mb, 3))
                 w_px = float(mb[2]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[2] > 0) else None
-                d_g = None
+                d_g = d_g_far = None
                 if cfg.standoff.ground_range and float(box[1] + box[3]) < self.camera.height_px - 1.0:  # feet in the view
-                    d_g = ground_range_m(float(box[0] + 0.5 * box[2]), float(box[1] + box[3]), self.camera,
-                                         R_frd_ned, height[0])
-                a_bar, sinfo = self.standoff.step(t_s, h_px, key, w_px, bound_scale=sc, range_ground_m=d_g)
+                    u_px, v_px = float(box[0] + 0.5 * box[2]), float(box[1] + box[3])
+                    d_g = ground_range_m(u_px, v_px, self.camera, R_frd_ned, height[0])
+                    if cfg.standoff.carry_ground_range:  # the bottom size_noise_px higher: the farthest it may be
+                        d_g_far = ground_range_m(u_px, v_px - cfg.standoff.size_noise_px, self.camera, R_frd_ned,
+                                                 height[0])
+                a_bar, sinfo = self.standoff.step(t_s, h_px, key, w_px, bound_scale=sc, range_ground_m=d_g,
+                                                  range_ground_far_m=d_g_far)
                 info.update(sinfo)
                 # a fixed camera pitches with the push: bound it so the box stays in the view
                 half_box = math.atan2(0.5 * float(box[3]), self.camera.fy_px)
@@ -306,7 +324,7 @@ class VisualController:
         # ---- forward push a_bar
         info: dict = {"timing_rate_hz": tb.rate_hz, "timing_latency_s": tb.latency_s, "timing_delay_s": tb.delay_s,
                       "timing_scale": sc}
-        a_bar = self._push(estimate, state, box, t_s, sc, eps, R_frd_ned, height, info)
+        a_bar = self._push(estimate, state, box, t_s, sc, eps, R_frd_ned, height, info, imu)
         self._state_last = state
         self.a_theta = law.complementary_filter(self.a_theta, a_bar, cfg.beta)
 

@@ -284,18 +284,20 @@ class AutopilotLink:
                 g = raw.angular_velocity_frd
                 gyro = np.array([g.forward_rad_s, g.right_rad_s, g.down_rad_s], float)
                 t = self.imu_raw.t_s
-        z = vz = dist = None
+        z = vz = vx = vy = dist = None
         now = self.clock.now()
         pv = self.pos_vel.value
         if pv is not None and self.pos_vel.age_s(now) <= self.cfg.telemetry_stale_s:
             z, vz = float(pv.position.down_m), float(pv.velocity.down_m_s)
+            vx, vy = float(pv.velocity.north_m_s), float(pv.velocity.east_m_s)
         ds = self.distance.value
         if ds is not None and self.distance.age_s(now) <= self.cfg.telemetry_stale_s:
             d = float(ds.current_distance_m)
             if math.isfinite(d) and float(ds.minimum_distance_m) <= d <= float(ds.maximum_distance_m):
                 dist = d
         return ImuSample(t_s=t, gyro_frd_radps=gyro, q_frd_to_ned=np.array([q.w, q.x, q.y, q.z], float),
-                         accel_frd_mps2=accel, z_ned_m=z, vz_ned_mps=vz, distance_bottom_m=dist)
+                         accel_frd_mps2=accel, z_ned_m=z, vz_ned_mps=vz, distance_bottom_m=dist,
+                         vx_ned_mps=vx, vy_ned_mps=vy)
 
     def imu_autopilot_t_s(self) -> float | None:
         """The autopilot's timestamp (s since its boot) of the newest HIGHRES_IMU, for latency checks."""

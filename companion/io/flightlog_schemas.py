@@ -153,7 +153,9 @@ ATTITUDE = obj("companion.Attitude", "Every IMU / attitude sample from PX4", {
     "accel_frd_mps2": vec(3, "Specific force (FRD), m/s^2", nullable=True),
     "z_ned_m": num("PX4's local position z (down; origin where its estimator started)", nullable=True),
     "vz_ned_mps": num("PX4's local velocity z (down)", nullable=True),
-    "distance_bottom_m": num("Downward distance sensor, within its valid range", nullable=True)})
+    "distance_bottom_m": num("Downward distance sensor, within its valid range", nullable=True),
+    "vx_ned_mps": num("PX4's local velocity north", nullable=True),
+    "vy_ned_mps": num("PX4's local velocity east", nullable=True)})
 
 COMMAND = obj("companion.AttitudeCommand", "Every attitude + thrust setpoint sent to PX4", {
     "t_s": T_S, "sent_t_s": num("When it was sent"),

@@ -277,7 +277,9 @@ class Recorder:
                                                 "q_frd_to_ned": fl.json_safe(i.q_frd_to_ned),
                                                 "accel_frd_mps2": fl.json_safe(i.accel_frd_mps2),
                                                 "z_ned_m": fl.json_safe(i.z_ned_m), "vz_ned_mps": fl.json_safe(i.vz_ned_mps),
-                                                "distance_bottom_m": fl.json_safe(i.distance_bottom_m)}))
+                                                "distance_bottom_m": fl.json_safe(i.distance_bottom_m),
+                                                "vx_ned_mps": fl.json_safe(i.vx_ned_mps),
+                                                "vy_ned_mps": fl.json_safe(i.vy_ned_mps)}))
         elif kind == "cmd":
             _, c, sent = item
             self._emit("cmd", c.t_s, fl.dumps({"t_s": c.t_s, "sent_t_s": sent, "q_frd_to_ned": fl.json_safe(c.q_frd_to_ned),

@@ -84,7 +84,8 @@ class DirectLink:
             return None
         return ImuSample(t_s=self.attitude_q.t_s, gyro_frd_radps=tel.omega_frd_radps, q_frd_to_ned=tel.q_frd_to_ned,
                          accel_frd_mps2=tel.specific_force_frd_mps2, z_ned_m=float(tel.position_ned_m[2]),
-                         vz_ned_mps=float(tel.velocity_ned_mps[2]))
+                         vz_ned_mps=float(tel.velocity_ned_mps[2]), vx_ned_mps=float(tel.velocity_ned_mps[0]),
+                         vy_ned_mps=float(tel.velocity_ned_mps[1]))
 
     # ------------------------------------------------------------------ commanding
     def enable_commanding(self) -> None:
