@@ -3,7 +3,8 @@
 import numpy as np
 
 from companion.tracking.memory import AppearanceMemory
-from companion.tracking.scoring import combined_scores, cosine_to_many, iou_one_to_many, iou_pairwise, valid_boxes
+from companion.tracking.scoring import (combined_scores, cosine_to_many, gather_parts, iou_one_to_many, iou_pairwise,
+                                       valid_boxes)
 
 
 def test_iou_hand_made():
@@ -60,3 +61,23 @@ def test_memory_complementary_filter():
     assert not m.update(np.array([np.nan, 1.0]))
     assert not m.update(None)
     assert not m.update(np.zeros(2))
+
+
+def test_gather_parts_completes_a_part_of_the_template_box_and_nothing_else():
+    """The simulator's walker as the proposals see it: head + shirt above the stripe (202-262) and
+    trousers below (267-359), the template on the whole (203-358).  The chosen trousers grow to the
+    whole; a neighbour beside the template, a region straddling it and a box already whole stay out."""
+    tmpl = np.array([467.0, 203.0, 27.0, 155.0])
+    trousers = np.array([467.0, 267.0, 27.0, 92.0])
+    upper = [467.0, 202.0, 27.0, 60.0]
+    band = [467.0, 226.0, 27.0, 36.0]  # inside the upper part
+    neighbour = [520.0, 200.0, 30.0, 160.0]
+    straddling = [427.0, 155.0, 67.0, 107.0]
+    boxes = np.array([neighbour, band, straddling, trousers, upper, [np.nan, 0, 1, 1]], float)
+    whole = gather_parts(trousers, boxes, tmpl)
+    np.testing.assert_allclose(whole, [467.0, 202.0, 27.0, 157.0])
+    assert iou_one_to_many(tmpl, whole[None])[0] > 0.98
+    # nothing completes a box that is already the template's, nor one with no part of it around
+    np.testing.assert_allclose(gather_parts(tmpl, boxes, tmpl), tmpl)
+    np.testing.assert_allclose(gather_parts(trousers, np.array([neighbour, straddling]), tmpl), trousers)
+    np.testing.assert_allclose(gather_parts(trousers, np.zeros((0, 4)), tmpl), trousers)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from companion.messages import TrackState
-from companion.tracking.scoring import iou_one_to_many
+from companion.tracking.scoring import gather_parts, iou_one_to_many
 
 
 def dcf_confidence(psr: float, psr_min: float) -> float:
@@ -53,6 +53,11 @@ class Choice:
         # a chosen proposal (agreeing, or a re-acquisition) ends the template's unsupported run
         self._unsupported = bool(lead and not from_proposal)
         if use_tmpl:
+            if (from_proposal and tmpl_box is not None and tmpl_conf >= cfg.template_min_conf
+                    and iou_one_to_many(tmpl_box, chosen[None])[0] >= cfg.template_fuse_min_iou):
+                # a proposal that agrees with the template: with the proposals that complete it
+                # as a part of the template's box (the generator finds parts; scoring.gather_parts)
+                chosen = gather_parts(chosen, boxes, tmpl_box)
             chosen = self.refiner.fuse(chosen, tmpl_box, tmpl_conf, following)
             if chosen is not None and not from_proposal:
                 self._score = float(tmpl_conf)

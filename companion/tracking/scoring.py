@@ -97,3 +97,28 @@ def combined_scores(
     s = lambda_iou * iou_last + lambda_ekf * iou_pred + lambda_map * cos
     s = np.where(valid_boxes(b), s, -np.inf)
     return s, {"iou": iou_last, "ekf": iou_pred, "map": cos}
+
+
+def gather_parts(box_xywh: np.ndarray, boxes_xywh: np.ndarray, ref_xywh: np.ndarray) -> np.ndarray:
+    """``box`` grown by the proposals that complete it as a part of ``ref`` (the template's box):
+    greedily the union with the proposal that raises the union's IOU with ``ref`` most, while one
+    does.  Why: the proposal generator finds an object's parts more often than the object (a walker
+    is one region above the shirt's stripe and one below; the click start's merge_parts), so the
+    best-scoring proposal is a part, and blended with the template it pulls the box onto that part
+    for good.  A union only grows towards ``ref``: a proposal outside it lowers the IOU and never
+    joins, so ``box`` comes back unchanged where no part of ``ref`` is missing."""
+    u = np.asarray(box_xywh, dtype=float).reshape(4)
+    b = np.asarray(boxes_xywh, dtype=float).reshape(-1, 4)
+    b = b[valid_boxes(b)]
+    best = float(iou_one_to_many(ref_xywh, u[None])[0])
+    while len(b):
+        x0, y0 = np.minimum(u[0], b[:, 0]), np.minimum(u[1], b[:, 1])
+        x1, y1 = np.maximum(u[0] + u[2], b[:, 0] + b[:, 2]), np.maximum(u[1] + u[3], b[:, 1] + b[:, 3])
+        unions = np.stack([x0, y0, x1 - x0, y1 - y0], axis=1)
+        v = iou_one_to_many(ref_xywh, unions)
+        j = int(np.argmax(v))
+        if not v[j] > best + 1e-9:
+            break
+        u, best = unions[j], float(v[j])
+        b = np.delete(b, j, axis=0)
+    return u
