@@ -208,7 +208,7 @@ class VisualController:
     def _closing_speed(self, box: np.ndarray, R_frd_ned: np.ndarray, imu: ImuSample) -> float | None:
         """PX4's velocity along the ray through the box's centre (m/s, + towards it): a static
         target's range shrinks at this rate.  None when PX4 reports no full velocity."""
-        v = (getattr(imu, "vx_ned_mps", None), getattr(imu, "vy_ned_mps", None), getattr(imu, "vz_ned_mps", None))
+        v = (imu.vx_ned_mps, imu.vy_ned_mps, imu.vz_ned_mps)
         if any(x is None or not math.isfinite(x) for x in v):
             return None
         cam = self.camera
