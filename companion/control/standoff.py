@@ -93,6 +93,12 @@ ETA_FF_MAX_1PS = 2.0
 GROUND_MIN_DEPRESSION_DEG = 2.0  # a ray flatter than this meets the ground too far (and too noisily) away
 
 
+def pixel_ray_ned(u_px: float, v_px: float, camera, R_frd_to_ned: np.ndarray) -> np.ndarray:
+    """The (unnormalised) NED direction of the ray through pixel (u, v) of ``camera``."""
+    return np.asarray(R_frd_to_ned, dtype=float) @ camera.R_cam_to_frd @ np.array(
+        [(u_px - camera.cx_px) / camera.fx_px, (v_px - camera.cy_px) / camera.fy_px, 1.0])
+
+
 def ground_range_m(u_px: float, v_px: float, camera, R_frd_to_ned: np.ndarray, height_m: float | None,
                    min_depression_deg: float = GROUND_MIN_DEPRESSION_DEG) -> float | None:
     """Horizontal range (m) to where the ray through pixel (u, v) -- the box's bottom centre, the
@@ -100,8 +106,7 @@ def ground_range_m(u_px: float, v_px: float, camera, R_frd_to_ned: np.ndarray, h
     unknown or the ray is less than ``min_depression_deg`` below the horizon (far: no range)."""
     if height_m is None or not (math.isfinite(height_m) and height_m > 0.0):
         return None
-    ray = np.asarray(R_frd_to_ned, dtype=float) @ camera.R_cam_to_frd @ np.array(
-        [(u_px - camera.cx_px) / camera.fx_px, (v_px - camera.cy_px) / camera.fy_px, 1.0])
+    ray = pixel_ray_ned(u_px, v_px, camera, R_frd_to_ned)
     n = float(np.linalg.norm(ray))
     if not (n > 0.0) or ray[2] / n < math.sin(math.radians(min_depression_deg)):  # NED: z down
         return None
@@ -271,13 +276,17 @@ class StandoffRegulator:
         d_hat = self.fy_px * H / math.exp(float(f.x[0]))
         return self.a_fwd_mps2 / max(d_hat, D_FF_MIN_M) + eta * eta
 
+    def _d_star_m(self) -> float:
+        """The stand-off in metres: the range at which a target of the prior height fills h*."""
+        return self.fy_px * self.cfg.assumed_target_height_m / self.h_star_px
+
     def _closest_reading(self, t_s: float, rho_size: float, range_ground_m: float | None,
                          range_ground_far_m: float | None = None) -> tuple:
         """rho (= d*/d) of the closest range reading: the size's, the ground's, the motion range's and
         the carried one's, each where configured and available -> (rho, rho_ground, d_motion_m,
         d_carried_m); feeds the carried range with this step's ground reading."""
         c = self.cfg
-        d_star_m = self.fy_px * c.assumed_target_height_m / self.h_star_px  # the stand-off in metres (prior height)
+        d_star_m = self._d_star_m()
         rho_ground = math.nan
         if c.ground_range and range_ground_m is not None and range_ground_m > 0.0 and c.assumed_target_height_m > 0.0:
             rho_ground = d_star_m / range_ground_m
@@ -350,7 +359,7 @@ class StandoffRegulator:
             # a static target closes at PX4's speed over its range: the faster of that rate (at the
             # closest reading) and the box's damps -- a box that stopped growing (its scale frozen)
             # reads no closing rate at all, and the approach on the carried range swung through it
-            d_closest_m = self.fy_px * c.assumed_target_height_m / self.h_star_px / rho
+            d_closest_m = self._d_star_m() / rho
             eta = max(eta, self._v_close / max(d_closest_m, D_FF_MIN_M))
         rho = max(rho, 1.0 / (1.0 + c.range_error_max))
         e = 1.0 / rho - 1.0

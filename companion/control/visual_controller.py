@@ -50,7 +50,7 @@ import numpy as np
 
 from companion.control import altitude, law
 from companion.control.law import _clip
-from companion.control.standoff import StandoffRegulator, ground_range_m
+from companion.control.standoff import StandoffRegulator, ground_range_m, pixel_ray_ned
 from companion.control.timing import PerceptionTiming
 from companion.frames import (
     GRAVITY_MPS2,
@@ -211,9 +211,7 @@ class VisualController:
         v = (imu.vx_ned_mps, imu.vy_ned_mps, imu.vz_ned_mps)
         if any(x is None or not math.isfinite(x) for x in v):
             return None
-        cam = self.camera
-        ray = R_frd_ned @ cam.R_cam_to_frd @ np.array([(float(box[0] + 0.5 * box[2]) - cam.cx_px) / cam.fx_px,
-                                                      (float(box[1] + 0.5 * box[3]) - cam.cy_px) / cam.fy_px, 1.0])
+        ray = pixel_ray_ned(float(box[0] + 0.5 * box[2]), float(box[1] + 0.5 * box[3]), self.camera, R_frd_ned)
         return float(np.dot(np.asarray(v, dtype=float), ray) / np.linalg.norm(ray))
 
     def _push(self, estimate: TargetEstimate, state, box: np.ndarray, t_s: float, sc: float, eps: float,
