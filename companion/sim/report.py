@@ -175,19 +175,43 @@ def build_report(*, scenario: str, profile: str, seed: int, px4_log, truth_log, 
     if not engaged:
         t0 = rec.prompt_t_s or (truth[0]["t_s"] if truth else 0.0)
     inwin = (lambda t: t0 <= t <= t1)
+    frames = [r for r in truth if r.get("kind") == "frame"]
+    wframes = [r for r in frames if inwin(r["t_s"])]
+    rep = {"scenario": scenario, "profile": profile, "seed": int(seed), "perception": perception,
+           "duration_s": round(float(t1 - t0), 3) if engaged else 0.0, "engaged": engaged}
+    autopilot, px4_mode = _autopilot_rows(px4, rec, t0, t1, engaged, inwin)
+    rep.update(autopilot)
+    rep.update(_tracking_rows(rec, wframes, principal_px, inwin, t0, t1))
+    rep.update(_motion_rows(truth, inwin))
+    rep["end_state"] = {"app": app_end_state, "px4_mode": px4_mode}
+    rep.update(_frame_rows(truth, frames, wframes, rec, t0, t1, engaged))
+    rep["camera_wh_px"] = list(camera_wh)
+    rep["wall_time_s"] = round(float(wall_time_s), 2)
+    rep["git_commit"] = git_commit()
+    if extra:
+        rep.update(extra)
+    return rep
+
+
+def _autopilot_rows(px4: list[dict], rec: FlightRecord, t0: float, t1: float, engaged: bool,
+                    inwin) -> tuple[dict, str]:
+    """What the mock PX4 saw: the time to OFFBOARD, its share of the window, the setpoint stream;
+    and its last mode."""
     modes = [r for r in px4 if r.get("kind") == "mode"]
     start = next((r for r in px4 if r.get("kind") == "start"), {"mode": "POSCTL"})
     sps = np.array([r["t_s"] for r in px4 if r.get("kind") == "setpoint" and inwin(r["t_s"])])
     gaps = np.diff(sps) if len(sps) > 1 else np.array([])
-    states = [r for r in truth if r.get("kind") == "truth" and inwin(r["t_s"])]
-    frames = [r for r in truth if r.get("kind") == "frame"]
-    wframes = [r for r in frames if inwin(r["t_s"])]
-    pos = np.array([r["pos"] for r in states]) if states else np.zeros((0, 3))
-    tgt = np.array([r["target_pos"] for r in states]) if states else np.zeros((0, 3))
-    dist = np.linalg.norm(pos - tgt, axis=1) if len(pos) else np.array([math.nan])
-    vel = np.array([r["vel"] for r in states]) if states else np.zeros((1, 3))
-    crashed = any(r["crashed"] for r in truth if r.get("kind") == "truth")
-    hits = sorted({r["collision"] for r in truth if r.get("kind") == "truth" and r.get("collision")})
+    last_mode = modes[-1]["to"] if modes else start.get("mode", "?")
+    return {
+        "time_to_offboard_s": round(float(t0 - rec.prompt_t_s), 3) if engaged and rec.prompt_t_s else None,
+        "offboard_time_fraction": round(offboard_fraction(modes, start.get("mode", "POSCTL"), t0, t1), 4) if engaged else 0.0,
+        "setpoint_rate_hz_median": round(float(1.0 / np.median(gaps)), 2) if len(gaps) and np.median(gaps) > 0 else 0.0,
+        "setpoint_gap_ms_max": round(float(gaps.max() * 1000.0), 2) if len(gaps) else None,
+    }, last_mode
+
+
+def _tracking_rows(rec: FlightRecord, wframes: list[dict], principal_px, inwin, t0: float, t1: float) -> dict:
+    """The tracker against the true box: in view, tracked, IoU, false tracking, re-acquisitions."""
     in_view = [r["truth"] is not None for r in wframes]
     cx, cy = principal_px
     err = [math.hypot(r["truth"][0] + r["truth"][2] / 2 - cx, r["truth"][1] + r["truth"][3] / 2 - cy)
@@ -207,16 +231,7 @@ def build_report(*, scenario: str, profile: str, seed: int, px4_log, truth_log, 
     reacq = reacquisitions(wframes, rec, est_by_seq, t1)
     # the worst one; a reappearance never re-acquired counts until the end of the flight
     reacq_s = max(((e["after_s"] if e["after_s"] is not None else t1 - e["t_s"]) for e in reacq), default=None)
-    last_mode = modes[-1]["to"] if modes else start.get("mode", "?")
-    stats = [r for r in truth if r.get("kind") == "render_stats"]
-    rep = {
-        "scenario": scenario, "profile": profile, "seed": int(seed), "perception": perception,
-        "duration_s": round(float(t1 - t0), 3) if engaged else 0.0,
-        "engaged": engaged,
-        "time_to_offboard_s": round(float(t0 - rec.prompt_t_s), 3) if engaged and rec.prompt_t_s else None,
-        "offboard_time_fraction": round(offboard_fraction(modes, start.get("mode", "POSCTL"), t0, t1), 4) if engaged else 0.0,
-        "setpoint_rate_hz_median": round(float(1.0 / np.median(gaps)), 2) if len(gaps) and np.median(gaps) > 0 else 0.0,
-        "setpoint_gap_ms_max": round(float(gaps.max() * 1000.0), 2) if len(gaps) else None,
+    return {
         "target_in_view_fraction": round(float(np.mean(in_view)), 4) if in_view else 0.0,
         "tracked_fraction": round(float(np.mean(tracked)), 4) if tracked else 0.0,
         "mean_iou": round(float(np.mean(ious)), 4) if ious else 0.0,
@@ -225,13 +240,33 @@ def build_report(*, scenario: str, profile: str, seed: int, px4_log, truth_log, 
         "reacquisitions": [{"t_s": round(e["t_s"] - t0, 3), "after_s": e["after_s"]} for e in reacq],
         "controller_bounds": controller_bounds(rec, inwin),
         "image_error_px_median": round(float(np.median(err)), 2) if err else None,
+    }
+
+
+def _motion_rows(truth: list[dict], inwin) -> dict:
+    """The vehicle against the target in the world: distances, speeds, collisions, the end."""
+    states = [r for r in truth if r.get("kind") == "truth" and inwin(r["t_s"])]
+    pos = np.array([r["pos"] for r in states]) if states else np.zeros((0, 3))
+    tgt = np.array([r["target_pos"] for r in states]) if states else np.zeros((0, 3))
+    dist = np.linalg.norm(pos - tgt, axis=1) if len(pos) else np.array([math.nan])
+    vel = np.array([r["vel"] for r in states]) if states else np.zeros((1, 3))
+    crashed = any(r["crashed"] for r in truth if r.get("kind") == "truth")
+    hits = sorted({r["collision"] for r in truth if r.get("kind") == "truth" and r.get("collision")})
+    return {
         "distance_m_initial": round(float(dist[0]), 3) if len(dist) else None,
         "distance_m_final": round(float(dist[-1]), 3) if len(dist) else None,
         "distance_m_min": round(float(np.nanmin(dist)), 3) if len(dist) else None,
         "speed_mps_max": round(float(np.linalg.norm(vel, axis=1).max()), 3),
         "target_speed_mps_max": round(max((r["target_speed"] for r in states), default=0.0), 3),
         "collided": bool(crashed or hits), "collisions": hits, "crashed": bool(crashed),
-        "end_state": {"app": app_end_state, "px4_mode": last_mode},
+    }
+
+
+def _frame_rows(truth: list[dict], frames: list[dict], wframes: list[dict], rec: FlightRecord, t0: float,
+                t1: float, engaged: bool) -> dict:
+    """The camera and the app's intake: frames rendered, processed, dropped, the renderer's stats."""
+    stats = [r for r in truth if r.get("kind") == "render_stats"]
+    return {
         "frames_rendered": len(frames), "frames_rendered_in_flight": len(wframes),
         "camera_fps_achieved": round(len(wframes) / (t1 - t0), 2) if engaged and t1 > t0 else None,
         "frames_processed": len(rec.processed), "frames_dropped": int(rec.frames_dropped),
@@ -239,12 +274,7 @@ def build_report(*, scenario: str, profile: str, seed: int, px4_log, truth_log, 
         "render_late_ticks": stats[-1]["late"] if stats else None,
         "render_mode": stats[-1].get("mode") if stats else None,
         "frames_not_rendered": stats[-1].get("not_rendered") if stats else None,  # demand mode: ticks skipped
-        "camera_wh_px": list(camera_wh), "wall_time_s": round(float(wall_time_s), 2),
-        "git_commit": git_commit(),
     }
-    if extra:
-        rep.update(extra)
-    return rep
 
 
 def series(truth_log, rec: FlightRecord, principal_px) -> dict:
