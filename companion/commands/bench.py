@@ -115,8 +115,6 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
     (ms, medians)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    import numpy as np
-
     from companion.frames import PinholeCamera
     from companion.messages import BoxPrompt, Frame
     from companion.tracking import Tracker
@@ -143,28 +141,41 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
             d = perc.process(Frame(t_s=0.0, seq=0, image_bgr=imgs[0]))
             trk.start(imgs[0], d, BoxPrompt(box))
             i = 1
-        frame = Frame(t_s=i / 30.0, seq=i, image_bgr=imgs[i])
-        t0, c0 = time.perf_counter(), time.process_time()
-        mask = trk.mask_box()
-        fut = pool.submit(prepare, frame.image_bgr, frame.t_s) if mask is not None else None
-        d = perc.process(frame, mask)
-        t_prep, c_prep = fut.result() if fut is not None else (0.0, 0.0)
-        t1, u1 = time.perf_counter(), time.thread_time()
-        est = trk.update(frame.image_bgr, d)
-        t2, c2, u2 = time.perf_counter(), time.process_time(), time.thread_time()
+        row = _timed_frame(trk, perc, pool, prepare, Frame(t_s=i / 30.0, seq=i, image_bgr=imgs[i]))
         i += 1
         if n_warm > 0:
             n_warm -= 1
             if n_warm == 0:
                 t_end = time.perf_counter() + seconds
             continue
-        rows.append({**perc.last_stages, "tracker_prepare_s": t_prep, "tracker_prepare_cpu_s": c_prep,
-                     "process_and_prepare_s": t1 - t0, "tracker_update_s": t2 - t1,
-                     "tracker_update_cpu_s": u2 - u1, "frame_s": t2 - t0,
-                     "frame_cpu_s": c2 - c0,
-                     "tracking": float(est.state.value == "tracking")})
+        rows.append(row)
         if len(rows) >= 3000:
             break
+    pool.shutdown(wait=True)
+    return _tracking_summary(rows, desc)
+
+
+def _timed_frame(trk, perc, pool, prepare, frame) -> dict:
+    """One frame of the tracking path, timed per stage (wall and CPU seconds)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    mask = trk.mask_box()
+    fut = pool.submit(prepare, frame.image_bgr, frame.t_s) if mask is not None else None
+    d = perc.process(frame, mask)
+    t_prep, c_prep = fut.result() if fut is not None else (0.0, 0.0)
+    t1, u1 = time.perf_counter(), time.thread_time()
+    est = trk.update(frame.image_bgr, d)
+    t2, c2, u2 = time.perf_counter(), time.process_time(), time.thread_time()
+    return {**perc.last_stages, "tracker_prepare_s": t_prep, "tracker_prepare_cpu_s": c_prep,
+            "process_and_prepare_s": t1 - t0, "tracker_update_s": t2 - t1,
+            "tracker_update_cpu_s": u2 - u1, "frame_s": t2 - t0,
+            "frame_cpu_s": c2 - c0,
+            "tracking": float(est.state.value == "tracking")}
+
+
+def _tracking_summary(rows: list[dict], desc: str) -> dict:
+    """Medians per frame and per stage, over all frames and split by full search / gate region."""
+    import numpy as np
+
     ms = np.array([r["frame_s"] for r in rows]) * 1000
     med = float(np.median(ms))
 
@@ -172,7 +183,6 @@ def _tracking_loop(prof, perc, seconds: float) -> dict:
         keys = sorted({k for r in sel for k in r if k.endswith("_s") and k != "frame_s"})
         return {k[:-2] + "_ms": round(1000 * float(np.median([r[k] for r in sel if k in r])), 2) for k in keys}
 
-    pool.shutdown(wait=True)
     full = [r for r in rows if r.get("full_search")]
     region = [r for r in rows if not r.get("full_search")]
     return {"sequence": desc, "frames": len(rows), "median_ms": round(med, 2),
