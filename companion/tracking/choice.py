@@ -53,10 +53,13 @@ class Choice:
         # a chosen proposal (agreeing, or a re-acquisition) ends the template's unsupported run
         self._unsupported = bool(lead and not from_proposal)
         if use_tmpl:
-            if (from_proposal and tmpl_box is not None and tmpl_conf >= cfg.template_min_conf
+            if (from_proposal and not self.refiner.learned and tmpl_box is not None
+                    and tmpl_conf >= cfg.template_min_conf
                     and iou_one_to_many(tmpl_box, chosen[None])[0] >= cfg.template_fuse_min_iou):
                 # a proposal that agrees with the template: with the proposals that complete it
-                # as a part of the template's box (the generator finds parts; scoring.gather_parts)
+                # as a part of the template's box (the generator finds parts; scoring.gather_parts).
+                # Not for a learned template: there the proposal measures the template's scale
+                # (NanoTemplate.fuse), and grown towards its box it would only measure the box itself
                 chosen = gather_parts(chosen, boxes, tmpl_box)
             chosen = self.refiner.fuse(chosen, tmpl_box, tmpl_conf, following)
             if chosen is not None and not from_proposal:
@@ -66,7 +69,7 @@ class Choice:
     def _learned_template_leads(self, use_tmpl, tmpl_box, tmpl_conf) -> bool:
         """A learned template layer (``refiner.learned``: NanoTrack) that is confident leads the
         other layers: it places the target better than they do and knows when it has lost it."""
-        return (use_tmpl and getattr(self.refiner, "learned", False) and tmpl_box is not None
+        return (use_tmpl and self.refiner.learned and tmpl_box is not None
                 and tmpl_conf >= self.cfg.template_min_conf)
 
     def _choose_learned(self, boxes, s, terms, res, tmpl_box, tmpl_conf, use_tmpl):

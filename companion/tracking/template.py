@@ -47,6 +47,10 @@ def _blend(a: np.ndarray, b: np.ndarray, w_a: float) -> np.ndarray:
 
 
 class _Layer:
+    # a learned tracker leads the other layers while confident (Choice._learned_template_leads), and
+    # the proposals measure its scale (NanoTemplate.fuse) rather than being completed to its box
+    learned = False
+
     def __init__(self, cfg):
         self.cfg = cfg
         self.ready = False
@@ -166,7 +170,7 @@ class NanoTemplate(CsrtTemplate):
     disagreeing or missing proposal leaves the CSRT rule (the proposal alone, or the template
     carried at the corrected size).  A re-initialisation starts the ratio again."""
 
-    learned = True  # a learned tracker: leads the other layers while confident (Choice._learned_template_leads)
+    learned = True
 
     def __init__(self, cfg, factory):
         super().__init__(cfg, factory)
