@@ -75,11 +75,7 @@ class LockstepFlight:
                  out_dir="sim_out", perception: str = "pipeline", video: bool = True, width: int | None = None,
                  height: int | None = None, latency: str = "model", record_dir: str | None = None,
                  engage_timeout_s: float = 30.0, overrides: dict | None = None, render: str = "auto", echo=print):
-        from companion.app import FlightApp
         from companion.config import load_profile, profile_to_toml
-        from companion.io.prompt import PromptInbox
-        from companion.pipeline import build_app
-        from companion.sim.vehicle.rotorpy_body import make as make_rotorpy
         from companion.sim.world import scenarios
 
         if latency not in ("model", "measured"):
@@ -99,36 +95,11 @@ class LockstepFlight:
         for p in (out / "track.mp4",):
             if p.exists():
                 p.unlink()
-        self.clock = clock = SimClock(0.0)
+        self.clock = SimClock(0.0)
         self.px4_log, self.truth_log = _JsonLines(out / "px4.jsonl"), _JsonLines(out / "truth.jsonl")
+        self._build_vehicle_side(prof, world)
+        self._build_app_side(prof, world, perception, video, record_dir, render, echo)
         s = prof.sim
-        vehicle = make_rotorpy({"position_ned_m": [float(x) for x in world.drone_start_ned_m],
-                                "yaw_rad": world.drone_start_yaw_rad, "profile": prof})
-        params = ParamTable({"COM_OF_LOSS_T": s.offboard_loss_timeout_s,
-                             "COM_OBL_RC_ACT": OFFBOARD_LOSS_ACTIONS[s.offboard_loss_action],
-                             "MPC_THR_HOVER": prof.sim.hover_thrust_01})
-        self.px4 = Px4Emulator(vehicle, params=params, start_mode="POSCTL", start_armed=True,
-                               noise=SensorNoise(s.gyro_noise_radps, s.accel_noise_mps2, s.attitude_noise_rad),
-                               seed=self.seed, log=self.px4_log)
-        self.scene = Scene(world, vehicle, write=self.truth_log)
-        self.px4.hooks.append(self.scene.after_physics)
-        self.link = DirectLink(self.px4, prof.link, clock)
-        pixels = perception != "oracle" or video or bool(record_dir) or render == "all"
-        self.camera = RenderedCamera(world, camera_from_profile(prof), seed=self.seed, pixels=pixels)
-        self.rec = FlightRecord()
-        self.video = Video(out / "track.mp4", prof.camera.rate_hz, lossless=True) if video else None
-        self.obs = Observer(self.rec, self.video, clock)
-        self.inbox = PromptInbox((prof.camera.width_px, prof.camera.height_px))
-        self.app = build_app(prof, camera=self.camera, inbox=self.inbox, observers=[self.obs], link=self.link,
-                             clock=clock, app_class=FlightApp)
-        self.recorder = None
-        if record_dir:
-            from companion.operator import attach_operator
-
-            op = attach_operator(self.app, prof.with_overrides({"prompt.liveview_enabled": False}),
-                                 record_dir=record_dir, argv=sys.argv)
-            self.recorder = op.recorder
-        self.prompter = Prompter(self.inbox, self.obs, self.rec, echo, box=not self.camera.pixels)
         # rates on the nanosecond grid
         self.dt_ns = round(s.physics_dt_s * NS)
         self.ctrl_ns = round(NS / prof.controller.rate_hz)
@@ -148,6 +119,48 @@ class LockstepFlight:
         self.modelled_latency_s: list[float] = []
         self._stop_reason: str | None = None
         self._finished = False
+
+    def _build_vehicle_side(self, prof, world) -> None:
+        """The PX4 emulator on the rotorpy body, the scene's truth after each physics step, the link."""
+        from companion.sim.vehicle.rotorpy_body import make as make_rotorpy
+
+        s = prof.sim
+        vehicle = make_rotorpy({"position_ned_m": [float(x) for x in world.drone_start_ned_m],
+                                "yaw_rad": world.drone_start_yaw_rad, "profile": prof})
+        params = ParamTable({"COM_OF_LOSS_T": s.offboard_loss_timeout_s,
+                             "COM_OBL_RC_ACT": OFFBOARD_LOSS_ACTIONS[s.offboard_loss_action],
+                             "MPC_THR_HOVER": prof.sim.hover_thrust_01})
+        self.px4 = Px4Emulator(vehicle, params=params, start_mode="POSCTL", start_armed=True,
+                               noise=SensorNoise(s.gyro_noise_radps, s.accel_noise_mps2, s.attitude_noise_rad),
+                               seed=self.seed, log=self.px4_log)
+        self.scene = Scene(world, vehicle, write=self.truth_log)
+        self.px4.hooks.append(self.scene.after_physics)
+        self.link = DirectLink(self.px4, prof.link, self.clock)
+
+    def _build_app_side(self, prof, world, perception: str, video: bool, record_dir, render: str, echo) -> None:
+        """The rendered camera, the app wired to it and the link, its observer, the operator's recorder
+        when asked, and the prompter that clicks."""
+        from companion.app import FlightApp
+        from companion.io.prompt import PromptInbox
+        from companion.pipeline import build_app
+
+        out, clock = self.out, self.clock
+        pixels = perception != "oracle" or video or bool(record_dir) or render == "all"
+        self.camera = RenderedCamera(world, camera_from_profile(prof), seed=self.seed, pixels=pixels)
+        self.rec = FlightRecord()
+        self.video = Video(out / "track.mp4", prof.camera.rate_hz, lossless=True) if video else None
+        self.obs = Observer(self.rec, self.video, clock)
+        self.inbox = PromptInbox((prof.camera.width_px, prof.camera.height_px))
+        self.app = build_app(prof, camera=self.camera, inbox=self.inbox, observers=[self.obs], link=self.link,
+                             clock=clock, app_class=FlightApp)
+        self.recorder = None
+        if record_dir:
+            from companion.operator import attach_operator
+
+            op = attach_operator(self.app, prof.with_overrides({"prompt.liveview_enabled": False}),
+                                 record_dir=record_dir, argv=sys.argv)
+            self.recorder = op.recorder
+        self.prompter = Prompter(self.inbox, self.obs, self.rec, echo, box=not self.camera.pixels)
 
     # ------------------------------------------------------------------ perception
     def _detect(self, frame, hints):
@@ -250,46 +263,17 @@ class LockstepFlight:
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
-        app, px4, link, clock = self.app, self.px4, self.link, self.clock
+        px4, link, clock = self.px4, self.link, self.clock
         wall0, cpu0 = time.perf_counter(), time.process_time()
-        self.echo(f"companion sim: LOCKSTEP (simulated time; the host's speed does not change the flight): "
-                  f"scenario {self.scenario} (seed {self.seed}), profile {self.profile_name}, perception "
-                  f"{self.perception}, camera {self.prof.camera.width_px}x{self.prof.camera.height_px} at "
-                  f"{self.cam_hz:g} Hz, perception latency "
-                  + (f"measured / {self.speedup:g}" if self.latency == "measured" else f"{self.latency_model_s * 1e3:.1f} ms")
-                  + f", flight {self.duration_s:g} s after OFFBOARD")
-        self.px4_log({"kind": "start", "t_s": 0.0, "mode": px4.mode, "armed": px4.armed})
-        link.publish(px4.measure(0.0))
-        # the hover thrust as the real-time app gets it: the emulated PX4's MPC_THR_HOVER, unless pinned
-        hover = resolve_hover_thrust(self.prof.controller, *link.read_param_float("MPC_THR_HOVER"))
-        if hover.warning:
-            print(f"companion sim: {hover.warning}", file=sys.stderr, flush=True)
-        if hover.value_01 is None:
-            raise RuntimeError(hover.error)
-        app.apply(app.core.event(0.0, C.LinkReady("autopilot connected (lockstep PX4 emulation)", hover.value_01)))
+        self._announce()
+        self._connect()
         t_ns, k_cam, next_ctrl, next_tel = 0, 0, self.ctrl_ns, self.tel_ns
         next_progress = 1.0
         dt = self.dt_ns / NS
         try:
             while self._stop_reason is None:
                 horizon = t_ns + self.dt_ns
-                while True:
-                    cam_ns = round(k_cam * NS / self.cam_hz)
-                    cands = [(cam_ns, _CAMERA), (next_ctrl, _CONTROL)]
-                    if self._deliveries:
-                        cands.append((self._deliveries[0][0], _DELIVER))
-                    te, kind = min(cands)
-                    if te >= horizon or self._stop_reason is not None:
-                        break
-                    clock.advance_to(max(te, t_ns) / NS)
-                    if kind == _CAMERA:
-                        k_cam += 1
-                        self._camera(te)
-                    elif kind == _DELIVER:
-                        self._deliver(te)
-                    else:
-                        next_ctrl += self.ctrl_ns
-                        self._control(te)
+                k_cam, next_ctrl = self._events_before(horizon, t_ns, k_cam, next_ctrl)
                 if self._stop_reason is not None:
                     break
                 t_ns = horizon
@@ -315,6 +299,48 @@ class LockstepFlight:
                 self.recorder.close()
         wall, self.cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
         return self._report(wall)
+
+    def _announce(self) -> None:
+        self.echo(f"companion sim: LOCKSTEP (simulated time; the host's speed does not change the flight): "
+                  f"scenario {self.scenario} (seed {self.seed}), profile {self.profile_name}, perception "
+                  f"{self.perception}, camera {self.prof.camera.width_px}x{self.prof.camera.height_px} at "
+                  f"{self.cam_hz:g} Hz, perception latency "
+                  + (f"measured / {self.speedup:g}" if self.latency == "measured" else f"{self.latency_model_s * 1e3:.1f} ms")
+                  + f", flight {self.duration_s:g} s after OFFBOARD")
+
+    def _connect(self) -> None:
+        """PX4's first telemetry and its hover thrust to the app, as the real-time app gets them."""
+        px4, link, app = self.px4, self.link, self.app
+        self.px4_log({"kind": "start", "t_s": 0.0, "mode": px4.mode, "armed": px4.armed})
+        link.publish(px4.measure(0.0))
+        # the hover thrust: the emulated PX4's MPC_THR_HOVER, unless pinned
+        hover = resolve_hover_thrust(self.prof.controller, *link.read_param_float("MPC_THR_HOVER"))
+        if hover.warning:
+            print(f"companion sim: {hover.warning}", file=sys.stderr, flush=True)
+        if hover.value_01 is None:
+            raise RuntimeError(hover.error)
+        app.apply(app.core.event(0.0, C.LinkReady("autopilot connected (lockstep PX4 emulation)", hover.value_01)))
+
+    def _events_before(self, horizon: int, t_ns: int, k_cam: int, next_ctrl: int) -> tuple[int, int]:
+        """Camera frames, detection deliveries and control ticks due before the next physics step, in
+        time order (ties: camera, then delivery, then control -- the kinds' order)."""
+        while True:
+            cam_ns = round(k_cam * NS / self.cam_hz)
+            cands = [(cam_ns, _CAMERA), (next_ctrl, _CONTROL)]
+            if self._deliveries:
+                cands.append((self._deliveries[0][0], _DELIVER))
+            te, kind = min(cands)
+            if te >= horizon or self._stop_reason is not None:
+                return k_cam, next_ctrl
+            self.clock.advance_to(max(te, t_ns) / NS)
+            if kind == _CAMERA:
+                k_cam += 1
+                self._camera(te)
+            elif kind == _DELIVER:
+                self._deliver(te)
+            else:
+                next_ctrl += self.ctrl_ns
+                self._control(te)
 
     def _shutdown(self, now: float) -> None:
         app = self.app
