@@ -111,12 +111,7 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
          f"camera {prof.camera.width_px}x{prof.camera.height_px} rendered at {prof.sim.camera_rate_hz:g} Hz "
          f"(sim.camera_rate_hz: below the camera's 60 Hz, as the renderer and the app share 2 cores here), "
          f"flight {duration_s:g} s after OFFBOARD; render mode {render}")
-    cmd = [sys.executable, "-m", "companion.sim.drivers.peer", "--parent-pid", str(os.getpid()),
-           "--scenario", scenario, "--seed", str(seed),
-           "--profile", str(prof_path), "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--log", str(px4_log),
-           "--frame-port", str(frame_port), "--truth-log", str(truth_log), "--render", render]
-    peer_err = open(out / "peer.log", "w", encoding="utf-8")
-    peer = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=peer_err, text=True, env=dict(os.environ))
+    peer, peer_err = _start_peer(out, scenario, seed, render, prof_path, px4_log, truth_log, mav_port, frame_port)
     tail = _Tail(truth_log)
     end_state = ["?"]
 
@@ -136,17 +131,34 @@ def run_sim(profile_name: str, scenario: str, *, duration_s: float = 20.0, seed:
         peer_err.close()
         if vid is not None:
             vid.close()
+    return write_outputs(out, scenario=scenario, profile_name=profile_name, seed=seed, perception=perception,
+                         prof=prof, rec=rec, wall_time_s=time.monotonic() - t_wall0,
+                         app_end_state=end_state[0], extra=_realtime_extra(rec, obs, vid, app, prof, duration_s, t_wall0),
+                         echo=echo)
+
+
+def _start_peer(out: Path, scenario: str, seed: int, render: str, prof_path: Path, px4_log: Path, truth_log: Path,
+                mav_port: int, frame_port: int):
+    """The simulator peer process (mock PX4 + rotorpy + renderer), its stderr to DIR/peer.log."""
+    cmd = [sys.executable, "-m", "companion.sim.drivers.peer", "--parent-pid", str(os.getpid()),
+           "--scenario", scenario, "--seed", str(seed),
+           "--profile", str(prof_path), "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--log", str(px4_log),
+           "--frame-port", str(frame_port), "--truth-log", str(truth_log), "--render", render]
+    peer_err = open(out / "peer.log", "w", encoding="utf-8")
+    peer = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=peer_err, text=True, env=dict(os.environ))
+    return peer, peer_err
+
+
+def _realtime_extra(rec: FlightRecord, obs: Observer, vid, app, prof, duration_s: float, t_wall0: float) -> dict:
+    """The real-time flight's own report fields: the perception rate and latency it got, the video, counters."""
     t0 = rec.engaged_t_s if rec.engaged_t_s is not None else t_wall0
     t1 = rec.end_t_s if rec.end_t_s is not None else time.monotonic()
     n_win = sum(1 for (t, *_r) in rec.processed if t0 <= t <= t1)
-    extra = {"clock": "realtime", "requested_duration_s": duration_s, "camera_rate_hz": prof.sim.camera_rate_hz,
-             "perception_rate_hz": round(n_win / (t1 - t0), 2) if t1 > t0 else None,
-             "perception_latency_s": obs.latency_s(t0, t1), "perception_latency_model": "this host, real time",
-             "real_time_factor": 1.0, "video_frames": vid.written if vid else 0,
-             "video_skipped": vid.skipped if vid else 0, "counters": app.counters.as_dict()}
-    return write_outputs(out, scenario=scenario, profile_name=profile_name, seed=seed, perception=perception,
-                         prof=prof, rec=rec, wall_time_s=time.monotonic() - t_wall0,
-                         app_end_state=end_state[0], extra=extra, echo=echo)
+    return {"clock": "realtime", "requested_duration_s": duration_s, "camera_rate_hz": prof.sim.camera_rate_hz,
+            "perception_rate_hz": round(n_win / (t1 - t0), 2) if t1 > t0 else None,
+            "perception_latency_s": obs.latency_s(t0, t1), "perception_latency_model": "this host, real time",
+            "real_time_factor": 1.0, "video_frames": vid.written if vid else 0,
+            "video_skipped": vid.skipped if vid else 0, "counters": app.counters.as_dict()}
 
 
 def _fresh_outputs(out: Path, profile_toml: str) -> tuple[Path, Path, Path]:
