@@ -44,6 +44,10 @@ class StandoffConfig(_Section):
                                       # forward by the distance flown towards it since (PX4's velocity), is a reading
                                       # now, and so is the closest of them; with one, a part box held implausible for
                                       # aspect_ref_s is followed.  Needs ground_range and motion_range
+    coast_brake_accel_mps2: NonNeg = 0.0  # while COASTING, advance along the last line of sight at most to the
+                                          # stand-off from the last range reading, planned to stop at this
+                                          # deceleration (companion/control/coast.py); 0 = off.  Needs
+                                          # assumed_target_height_m (metres), at most the push bound pitch_accel_mps2
 
     @model_validator(mode="after")
     def _ranges_need_their_inputs(self) -> "StandoffConfig":
@@ -53,6 +57,8 @@ class StandoffConfig(_Section):
             raise ValueError("motion_range needs assumed_target_height_m > 0 and speed_model_leak_per_s > 0 (our speed)")
         if self.carry_ground_range and not (self.ground_range and self.motion_range):
             raise ValueError("carry_ground_range needs ground_range (the readings) and motion_range (a static target)")
+        if self.coast_brake_accel_mps2 > 0.0 and not self.assumed_target_height_m > 0.0:
+            raise ValueError("coast_brake_accel_mps2 needs assumed_target_height_m > 0 (the ranges in metres)")
         return self
 
 
@@ -131,6 +137,14 @@ class ControllerConfig(_Section):
             raise ValueError("need thrust_min_01 < thrust_max_01")
         if self.hover_thrust_01 is not None and not self.thrust_min_01 < self.hover_thrust_01 < self.thrust_max_01:
             raise ValueError("need thrust_min_01 < hover_thrust_01 < thrust_max_01")
+        return self
+
+    @model_validator(mode="after")
+    def _coast_brake_within_the_push(self) -> "ControllerConfig":
+        """A stop planned harder than the push may ask for (its bound, pitch_accel_mps2) overshoots."""
+        if self.standoff.coast_brake_accel_mps2 > self.pitch_accel_mps2:
+            raise ValueError(f"controller.standoff.coast_brake_accel_mps2 = {self.standoff.coast_brake_accel_mps2} exceeds"
+                             f" the push bound controller.pitch_accel_mps2 = {self.pitch_accel_mps2}")
         return self
 
     @model_validator(mode="after")

@@ -280,6 +280,10 @@ class StandoffRegulator:
         """The stand-off in metres: the range at which a target of the prior height fills h*."""
         return self.fy_px * self.cfg.assumed_target_height_m / self.h_star_px
 
+    def standoff_m(self) -> float:
+        """The stand-off in metres (:meth:`_d_star_m`; 0 without a prior target height)."""
+        return self._d_star_m()
+
     def _closest_reading(self, t_s: float, rho_size: float, range_ground_m: float | None,
                          range_ground_far_m: float | None = None) -> tuple:
         """rho (= d*/d) of the closest range reading: the size's, the ground's, the motion range's and

@@ -11,6 +11,9 @@ an :class:`AttitudeThrust` for PX4 (q FRD->NED, thrust 0..1).  What it promises:
 * COASTING: the forward push decays as exp(-t_coast / coast_decay_s); lateral, vertical and yaw
   corrections keep running on the EKF prediction, never exceed, per axis, the magnitude they had
   at the last TRACKING step, and fade with the same factor (so the vehicle levels out smoothly).
+  In stand-off mode with ``standoff.coast_brake_accel_mps2``, the push is also bounded so that the
+  drone does not advance along the last line of sight past the stand-off from the last range
+  reading (:mod:`coast`): the faded push fades only what we command, not the speed we have.
 * Altitude guard (:mod:`altitude`): the desired force's vertical part is bounded so that the vehicle
   stays between ``altitude.floor_m`` and ``altitude.ceiling_m`` above the ground, in both modes.
 * Rate / latency-aware (:mod:`timing`): the perception rate and latency measured online scale the
@@ -49,6 +52,7 @@ import math
 import numpy as np
 
 from companion.control import altitude, law
+from companion.control.coast import CoastAdvance
 from companion.control.law import _clip
 from companion.control.standoff import StandoffRegulator, ground_range_m, pixel_ray_ned
 from companion.control.timing import PerceptionTiming
@@ -76,6 +80,8 @@ class VisualController:
         t = cfg.timing  # measured across engagements: a reset does not make the computer faster
         self.timing = PerceptionTiming(t.delay_tolerated_s, t.scale_min, t.window_s)
         self.standoff = StandoffRegulator(cfg.standoff, camera.height_px, camera.fy_px, cfg.pitch_accel_mps2)
+        b = cfg.standoff.coast_brake_accel_mps2
+        self.coast = CoastAdvance(b) if (cfg.mode == "standoff" and b > 0.0) else None
         self._yaw_ned_last = 0.0
         self.reset()
 
@@ -94,6 +100,8 @@ class VisualController:
         self._coast_start: float | None = None
         self._a_corr: tuple[float, float] | None = None  # last lateral / vertical correction (slew)
         self.standoff.reset()
+        if self.coast is not None:
+            self.coast.reset()
 
     def _reset_derivatives(self) -> None:
         self._e_prev: tuple[float, float] | None = None  # previous box centre (px) and its rate
@@ -112,6 +120,8 @@ class VisualController:
         self._coast_start = None
         self._a_corr = (0.0, 0.0)  # level: no correction; the next one slews in from zero
         self.standoff.reset()
+        if self.coast is not None:
+            self.coast.reset()
         if math.isfinite(t_s):
             self.standoff.observe_accel(t_s, 0.0)  # level: no forward acceleration commanded
             self.standoff.observe_closing_speed(t_s, None)  # and no line of sight
@@ -228,6 +238,12 @@ class VisualController:
             t_coast = t_s - self._coast_start
             a_bar = self._last_tracked[0] * math.exp(-t_coast / cfg.coast_decay_s)
             info["t_coast_s"] = t_coast
+            if self.coast is not None:  # no advance past the stand-off from the last range (coast.py)
+                v = self.coast.speed_mps(imu.vx_ned_mps, imu.vy_ned_mps, self.standoff.v_model)
+                a_cap = max(self.coast.bound(t_s, v), -cfg.pitch_accel_mps2 * sc)
+                a_bar = min(a_bar, a_cap)
+                info.update({"coast_advance_bound_mps2": a_cap, "coast_travel_m": self.coast.travel_m,
+                             "coast_allowed_m": self.coast.allowed_m})
         else:
             self._coast_start = None
             if self.mode == "standoff":
@@ -246,6 +262,10 @@ class VisualController:
                 a_bar, sinfo = self.standoff.step(t_s, h_px, key, w_px, bound_scale=sc, range_ground_m=d_g,
                                                   range_ground_far_m=d_g_far)
                 info.update(sinfo)
+                if self.coast is not None:  # the range and line of sight a coast may not advance past
+                    self.coast.tracked(self.standoff.standoff_m() / sinfo["standoff_rho"], self.standoff.standoff_m(),
+                                       pixel_ray_ned(float(box[0] + 0.5 * box[2]), float(box[1] + 0.5 * box[3]),
+                                                     self.camera, R_frd_ned))
                 # a fixed camera pitches with the push: bound it so the box stays in the view
                 half_box = math.atan2(0.5 * float(box[3]), self.camera.fy_px)
                 th = (0.5 * self.camera.vertical_fov_rad() - half_box - math.radians(cfg.standoff.view_margin_deg)
