@@ -278,8 +278,9 @@ class VisualController:
                 info["push_bound_mps2"] = a_bar
         return a_bar
 
-    def _step(self, estimate: TargetEstimate | None, imu: ImuSample, t_s: float) -> AttitudeThrust:
-        cfg = self.cfg
+    def _refused(self, estimate: TargetEstimate | None, imu: ImuSample, t_s: float) -> AttitudeThrust | None:
+        """The level command for inputs the law cannot use (attitude, time, gyro or box not finite:
+        fallback; no target, LOST, IDLE: level-out), else None.  Keeps the heading it reads."""
         q = np.asarray(imu.q_frd_to_ned, dtype=float)
         if not (math.isfinite(t_s) and q.shape == (4,) and np.all(np.isfinite(q)) and np.linalg.norm(q) > 1e-6):
             self._state_last = None
@@ -288,9 +289,7 @@ class VisualController:
         if gyro.shape != (3,) or not np.all(np.isfinite(gyro)):
             self._state_last = None
             return self._level(t_s, "fallback", "imu gyro not finite", q)
-        roll, theta_frd, yaw_ned = euler_zyx_from_quat(q)
-        self._yaw_ned_last = yaw_ned
-
+        self._yaw_ned_last = euler_zyx_from_quat(q)[2]
         state = None if estimate is None else estimate.state
         if state is None or state in (TrackState.LOST, TrackState.IDLE):
             self._state_last = state
@@ -300,6 +299,66 @@ class VisualController:
         if box.shape != (4,) or not np.all(np.isfinite(box)) or box[2] <= 0 or box[3] <= 0:
             self._state_last = None
             return self._level(t_s, "fallback", "target box not finite or empty", q)
+        return None
+
+    def _timed_gains(self, estimate: TargetEstimate, state: TrackState, seq: int, t_s: float):
+        """The perception timing measured online (a TRACKING frame is a sample) and the paper's gains
+        scaled by its bound (:mod:`timing`)."""
+        if state == TrackState.TRACKING and seq >= 0 and math.isfinite(estimate.t_s):
+            self.timing.observe(t_s, seq, float(estimate.t_s) - float(estimate.since_update_s))
+        tb = self.timing.bounds()
+        sc = tb.scale
+        gains = self.gains if sc >= 1.0 else law.Gains(*(sc * g for g in (
+            self.gains.kp_phi, self.gains.kd_phi, self.gains.kp_tau, self.gains.kd_tau, self.gains.kp_psi,
+            self.gains.kd_psi)))
+        return tb, gains
+
+    def _corrections(self, a: np.ndarray, psi: float, e_w: float, de_w: float, gains, dt, dt_yaw: float,
+                     state: TrackState, a_bar: float, info: dict) -> tuple[float, float]:
+        """The lateral / vertical corrections of ``a`` (in place) and the desired yaw: held on an
+        implausible box, bounded in authority and jerk, bounded and faded while COASTING.
+        -> (psi_d, yaw offset)."""
+        cfg = self.cfg
+        implausible = bool(info.get("aspect_implausible", False))
+        if implausible:
+            # the box is a part of the target or another object (stand-off's aspect check): its
+            # centre is no measurement of the target's, so do not chase it (seen: down to the floor)
+            # — the corrections slew to zero and the heading holds until a plausible box returns
+            a[1] = a[2] = 0.0
+        if cfg.vertical_accel_max_mps2 is not None:  # the vertical channel's own, tighter authority
+            a[2] = _clip(float(a[2]), -cfg.vertical_accel_max_mps2, cfg.vertical_accel_max_mps2)
+        if self._a_corr is not None and dt is not None and 0.0 < dt <= cfg.derivative_reset_dt_s:
+            a[1] = law.slew(self._a_corr[0], float(a[1]), cfg.correction_jerk_max_mps3, dt)
+            a[2] = law.slew(self._a_corr[1], float(a[2]), cfg.correction_jerk_max_mps3, dt)
+        yaw_max = math.radians(cfg.yaw_rate_max_degps) / cfg.px4_yaw_p
+        psi_d = law.desired_yaw(psi, e_w, de_w, gains, dt_yaw, yaw_max)
+        yaw_off = math.remainder(psi_d - psi, 2 * math.pi)
+        if implausible:
+            yaw_off, psi_d = 0.0, psi
+        if state == TrackState.COASTING:
+            # bounded by the last tracked correction, and fading with the push: a correction held
+            # for the whole coast (2 s) would integrate into metres of drift on a stale prediction
+            _, ay0, az0, yo0 = self._last_tracked
+            fade = math.exp(-info["t_coast_s"] / cfg.coast_decay_s)
+            a[1] = min(max(float(a[1]), -abs(ay0)), abs(ay0)) * fade
+            a[2] = min(max(float(a[2]), -abs(az0)), abs(az0)) * fade
+            yaw_off = min(max(yaw_off, -abs(yo0)), abs(yo0)) * fade
+            psi_d = psi + yaw_off
+        else:
+            self._last_tracked = (a_bar, float(a[1]), float(a[2]), yaw_off)
+        self._a_corr = (float(a[1]), float(a[2]))
+        return psi_d, yaw_off
+
+    def _step(self, estimate: TargetEstimate | None, imu: ImuSample, t_s: float) -> AttitudeThrust:
+        cfg = self.cfg
+        refused = self._refused(estimate, imu, t_s)
+        if refused is not None:
+            return refused
+        q = np.asarray(imu.q_frd_to_ned, dtype=float)
+        gyro = np.asarray(imu.gyro_frd_radps, dtype=float)
+        roll, theta_frd, _ = euler_zyx_from_quat(q)
+        state = estimate.state
+        box = np.asarray(estimate.box_xywh_px, dtype=float)
 
         # ---- time step and derivative restarts
         dt = None if self._t_last is None else t_s - self._t_last
@@ -330,13 +389,8 @@ class VisualController:
         e_w, e_h = law.image_errors(s, p)
         # de/dt = ds/dt - dp/dt: the box by differencing (real dt, low-passed), s_y from the gyro
         seq = int(estimate.frame_seq)
-        if state == TrackState.TRACKING and seq >= 0 and math.isfinite(estimate.t_s):
-            self.timing.observe(t_s, seq, float(estimate.t_s) - float(estimate.since_update_s))
-        tb = self.timing.bounds()
+        tb, gains = self._timed_gains(estimate, state, seq, t_s)
         sc = tb.scale
-        gains = self.gains if sc >= 1.0 else law.Gains(*(sc * g for g in (
-            self.gains.kp_phi, self.gains.kd_phi, self.gains.kp_tau, self.gains.kd_tau, self.gains.kp_psi,
-            self.gains.kd_psi)))
         de_w, de_h = self._image_rates(p, seq, t_s, dt, restart, roll, theta_frd, gyro, eps)
 
         # ---- forward push a_bar
@@ -348,34 +402,7 @@ class VisualController:
 
         # ---- force, thrust, yaw, attitude
         a = law.body_acceleration(self.a_theta, e_w, de_w, e_h, de_h, gains, cfg.lateral_accel_max_mps2)
-        implausible = bool(info.get("aspect_implausible", False))
-        if implausible:
-            # the box is a part of the target or another object (stand-off's aspect check): its
-            # centre is no measurement of the target's, so do not chase it (seen: down to the floor)
-            # — the corrections slew to zero and the heading holds until a plausible box returns
-            a[1] = a[2] = 0.0
-        if cfg.vertical_accel_max_mps2 is not None:  # the vertical channel's own, tighter authority
-            a[2] = _clip(float(a[2]), -cfg.vertical_accel_max_mps2, cfg.vertical_accel_max_mps2)
-        if self._a_corr is not None and dt is not None and 0.0 < dt <= cfg.derivative_reset_dt_s:
-            a[1] = law.slew(self._a_corr[0], float(a[1]), cfg.correction_jerk_max_mps3, dt)
-            a[2] = law.slew(self._a_corr[1], float(a[2]), cfg.correction_jerk_max_mps3, dt)
-        yaw_max = math.radians(cfg.yaw_rate_max_degps) / cfg.px4_yaw_p
-        psi_d = law.desired_yaw(psi, e_w, de_w, gains, dt_yaw, yaw_max)
-        yaw_off = math.remainder(psi_d - psi, 2 * math.pi)
-        if implausible:
-            yaw_off, psi_d = 0.0, psi
-        if state == TrackState.COASTING:
-            # bounded by the last tracked correction, and fading with the push: a correction held
-            # for the whole coast (2 s) would integrate into metres of drift on a stale prediction
-            _, ay0, az0, yo0 = self._last_tracked
-            fade = math.exp(-info["t_coast_s"] / cfg.coast_decay_s)
-            a[1] = min(max(float(a[1]), -abs(ay0)), abs(ay0)) * fade
-            a[2] = min(max(float(a[2]), -abs(az0)), abs(az0)) * fade
-            yaw_off = min(max(yaw_off, -abs(yo0)), abs(yo0)) * fade
-            psi_d = psi + yaw_off
-        else:
-            self._last_tracked = (a_bar, float(a[1]), float(a[2]), yaw_off)
-        self._a_corr = (float(a[1]), float(a[2]))
+        psi_d, yaw_off = self._corrections(a, psi, e_w, de_w, gains, dt, dt_yaw, state, a_bar, info)
         q_d, thrust, tau_d = self._attitude_thrust(a, psi, psi_d, R_enu, imu, height, info, t_s)
         if not (np.all(np.isfinite(q_d)) and math.isfinite(thrust)):
             self._state_last = None
