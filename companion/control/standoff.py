@@ -314,18 +314,10 @@ class StandoffRegulator:
                 rho = max(rho, d_star_m / d_carried)
         return rho, rho_ground, d_m, d_carried
 
-    def step(self, t_s: float, h_px: float, key, w_px: float | None = None, bound_scale: float = 1.0,
-             range_ground_m: float | None = None, range_ground_far_m: float | None = None) -> tuple[float, dict]:
-        """``h_px``: the newest measured box height; ``key`` changes when it is a new measurement
-        (the frame sequence number): otherwise the filter only predicts.  ``bound_scale`` (0..1,
-        :mod:`companion.control.timing`) scales the push bound and the closing-speed bounds.
-        ``range_ground_m``: the flat-ground range to the box's bottom (:func:`ground_range_m`), read
-        only with ``ground_range`` on (see the module doc); ``range_ground_far_m``: the same with the
-        bottom ``size_noise_px`` higher, the one ``carry_ground_range`` carries (default: the reading)."""
+    def _measure(self, t_s: float, h_px: float, key, w_px: float | None, u: float) -> bool:
+        """The size filter's step on this box height: an update on a new, plausible, in-gate measurement
+        (and a motion-range sample), else a prediction.  -> whether the measurement was gated out."""
         c = self.cfg
-        v_max = c.speed_max_mps * bound_scale
-        a_max = self.accel_max_mps2 * bound_scale
-        u = self._growth_feed_forward()
         gated = False
         if key != self._last_key or not self.filter.ready:
             self._last_key = key
@@ -355,6 +347,43 @@ class StandoffRegulator:
                     self.motion.add(t_s, self._travel(), h_px)
         else:
             self.filter.predict(t_s, u)
+        return gated
+
+    def _bounded(self, t_s: float, a: float, v_max: float) -> tuple[float, float]:
+        """The push ``a`` after the part-box brake, the box-free speed bound and the ramp filter.
+        -> (push, the speed bound's push limit)."""
+        c = self.cfg
+        if self._implausible:
+            # not the whole target: never push on it, and brake the speed we commanded ourselves
+            # (v_model, box-free) to zero in ~1 s — a zero push alone coasts on (little drag)
+            a = min(a, -max(self.v_model, 0.0) / 1.0)
+        a_speed = math.inf
+        if c.speed_model_leak_per_s > 0.0:  # the box-free speed bound (module doc)
+            a_speed = c.speed_model_leak_per_s * v_max + (v_max - self.v_model) / 1.0
+            a = min(max(a, -c.speed_model_leak_per_s * v_max - (v_max + self.v_model)), a_speed)
+        if c.accel_filter_s > 0.0:
+            if self._a is None or self._t is None:
+                # the push starts from zero and ramps in over accel_filter_s: no pitch jolt on the
+                # first tick after OFFBOARD engages or after a reset (measured: -6 deg before this)
+                self._a, self._t = 0.0, t_s
+            k = min(1.0, max(0.0, t_s - self._t) / (c.accel_filter_s + 1e-12))
+            a = self._a + k * (a - self._a)
+        self._a, self._t = a, t_s
+        return a, a_speed
+
+    def step(self, t_s: float, h_px: float, key, w_px: float | None = None, bound_scale: float = 1.0,
+             range_ground_m: float | None = None, range_ground_far_m: float | None = None) -> tuple[float, dict]:
+        """``h_px``: the newest measured box height; ``key`` changes when it is a new measurement
+        (the frame sequence number): otherwise the filter only predicts.  ``bound_scale`` (0..1,
+        :mod:`companion.control.timing`) scales the push bound and the closing-speed bounds.
+        ``range_ground_m``: the flat-ground range to the box's bottom (:func:`ground_range_m`), read
+        only with ``ground_range`` on (see the module doc); ``range_ground_far_m``: the same with the
+        bottom ``size_noise_px`` higher, the one ``carry_ground_range`` carries (default: the reading)."""
+        c = self.cfg
+        v_max = c.speed_max_mps * bound_scale
+        a_max = self.accel_max_mps2 * bound_scale
+        u = self._growth_feed_forward()
+        gated = self._measure(t_s, h_px, key, w_px, u)
         h = math.exp(float(self.filter.x[0]))
         eta = float(self.filter.x[1])
         rho_size = h / self.h_star_px
@@ -380,22 +409,7 @@ class StandoffRegulator:
         # away a small box's noisy growth rate would be amplified into pitch jitter
         a = c.gain_rate_mps * (eta_ref - eta) / max(rho, RHO_GAIN_MIN)
         a = min(max(a, -a_max), a_max)
-        if self._implausible:
-            # not the whole target: never push on it, and brake the speed we commanded ourselves
-            # (v_model, box-free) to zero in ~1 s — a zero push alone coasts on (little drag)
-            a = min(a, -max(self.v_model, 0.0) / 1.0)
-        a_speed = math.inf
-        if c.speed_model_leak_per_s > 0.0:  # the box-free speed bound (module doc)
-            a_speed = c.speed_model_leak_per_s * v_max + (v_max - self.v_model) / 1.0
-            a = min(max(a, -c.speed_model_leak_per_s * v_max - (v_max + self.v_model)), a_speed)
-        if c.accel_filter_s > 0.0:
-            if self._a is None or self._t is None:
-                # the push starts from zero and ramps in over accel_filter_s: no pitch jolt on the
-                # first tick after OFFBOARD engages or after a reset (measured: -6 deg before this)
-                self._a, self._t = 0.0, t_s
-            k = min(1.0, max(0.0, t_s - self._t) / (c.accel_filter_s + 1e-12))
-            a = self._a + k * (a - self._a)
-        self._a, self._t = a, t_s
+        a, a_speed = self._bounded(t_s, a, v_max)
         info = {"standoff_rho": rho, "standoff_rho_size": rho_size, "standoff_rho_ground": rho_ground,
                 "range_motion_m": d_m, "motion_travel_source": self._travel_source, "range_carried_m": d_carried,
                 "range_ground_m": range_ground_m if range_ground_m is not None else math.nan,
