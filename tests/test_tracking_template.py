@@ -10,6 +10,7 @@ from pydantic import ValidationError
 from companion.config import TrackerConfig
 from companion.messages import BoxPrompt, Detections, PointPrompt, TrackState
 from companion.tracking import Tracker
+from companion.tracking.scoring import iou_one_to_many
 from companion.tracking.template import NanoTemplate, NccTemplate, TemplateError, build_template_layer
 
 RNG = np.random.default_rng(3)
@@ -37,7 +38,11 @@ def test_layer_off_by_default_and_backend_fallback():
 def _csrt_boxes(cfg, frames):
     layer = build_template_layer(cfg)
     layer.start(frames[0], np.array([60.0, 40.0, 120.0, 150.0]))
-    return [layer.locate(f, None)[0] for f in frames[1:]]
+    out = []
+    for f in frames[1:]:
+        layer.locate(f, None)
+        out.append(layer._own.copy())  # CSRT's own box (the layer's is scaled by its pixel match)
+    return out
 
 
 @pytest.mark.parametrize("field,value", [("csrt_admm_iterations", 1), ("csrt_admm_iterations", 2),
@@ -276,3 +281,59 @@ def test_the_shipped_nanotrack_profile_builds_the_learned_layer_from_the_users_f
     assert prof.tracker.template_backend == "nanotrack" and prof.tracker.template_lead
     layer = build_template_layer(prof.tracker)
     assert isinstance(layer, NanoTemplate) and layer.learned
+
+
+def _growing(k, growth):
+    """A 40x50 textured target on a flat background growing by ``growth`` per frame, drifting 1 px
+    a frame (nearest-neighbour texture: CSRT's own scale search does not follow it)."""
+    tex = np.random.default_rng(5).integers(0, 255, (12, 10, 3), dtype=np.uint8)
+    s = growth ** k
+    w, h = int(round(40 * s)), int(round(50 * s))
+    img = np.full((360, 480, 3), 90, np.uint8)
+    x, y = 200 - w // 2 + k, 170 - h // 2
+    img[y:y + h, x:x + w] = cv2.resize(tex, (w, h), interpolation=cv2.INTER_NEAREST)
+    return img, np.array([x, y, w, h], float)
+
+
+@pytest.mark.parametrize("growth", [0.995, 1.0])
+def test_csrt_box_scale_follows_the_pixels_not_the_proposals(growth):
+    """The CSRT layer's box is CSRT's scaled by a multi-scale match of its pixels: on a target
+    shrinking 0.5 %/frame (x0.55 in 120 frames) it follows where CSRT alone does not; agreeing
+    proposals 25 % too large on every frame (a loose box; their sizes once fed the scale and ran it
+    away) do not move it, nor does a constant size."""
+    layer = _csrt_scale_layer()
+    img, truth = _growing(0, growth)
+    layer.start(img, truth)
+    for k in range(1, 121):
+        img, truth = _growing(k, growth)
+        box, conf = layer.locate(img, None)
+        c = truth[:2] + truth[2:] / 2
+        prop = np.r_[c - 1.25 * truth[2:] / 2, 1.25 * truth[2:]]
+        layer.learn(img, layer.fuse(prop, box, conf, True))
+        size = np.sqrt(box[2] * box[3] / (truth[2] * truth[3]))
+        assert 0.85 <= size <= 1.15, (k, size)
+        assert iou_one_to_many(box, truth[None])[0] >= 0.5, k  # on the target
+    # the scaling did the work (CSRT's own box kept its size): g ~ the log growth, ln 0.55 = -0.6
+    assert abs(layer._change - 120 * np.log(growth)) < 0.15
+
+
+def test_csrt_pixel_scale_never_grows_csrts_box():
+    """On a growing target the layer's box is never larger than CSRT's own (g <= 0): a box too large
+    is the one the proposals' completion (scoring.gather_parts) follows."""
+    layer = _csrt_scale_layer()
+    img, truth = _growing(0, 1.005)
+    layer.start(img, truth)
+    for k in range(1, 61):
+        img, truth = _growing(k, 1.005)
+        box, conf = layer.locate(img, None)
+        layer.learn(img, layer.fuse(box, box, conf, True))
+        assert layer._change <= 0.0 and box[2] <= layer._own[2] + 1e-9 and box[3] <= layer._own[3] + 1e-9, k
+
+
+def _csrt_scale_layer():
+    cfg = _cfg(template_backend="csrt", template_blend=0.7, template_lead=True, csrt_admm_iterations=2,
+               csrt_use_segmentation=False)  # indoor's CSRT settings
+    layer = build_template_layer(cfg)
+    if not hasattr(layer, "_factory"):
+        pytest.skip("no CSRT in this OpenCV")
+    return layer

@@ -51,7 +51,7 @@ class TrackerConfig(_Section):
     # failure only: it reads no confidence)
     template_min_conf: Unit = 0.5
     template_carry: bool = False  # while TRACKING, the template's box stands in for a missing proposal
-    template_learn_rate: Unit = 0.1  # ncc: template <- (1 - r) template + r patch
+    template_learn_rate: Unit = 0.1  # ncc, csrt (its scale template): template <- (1 - r) template + r patch
     template_search_factor: Pos = 3.0  # ncc: search window side, in box sizes
     # csrt: the iterations of its filter solver (ADMM) per frame (OpenCV's
     # TrackerCSRT_Params.admm_iterations; OpenCV's default 4).  CSRT's update is the largest single
@@ -89,7 +89,9 @@ class TrackerConfig(_Section):
         error: the ablation switches layers off on any profile)."""
         unread = []
         if self.template_backend in ("csrt", "nanotrack"):
-            unread += ["template_learn_rate", "template_search_factor"]
+            unread += ["template_search_factor"]
+        if self.template_backend == "nanotrack":
+            unread += ["template_learn_rate"]
         if self.template_backend == "csrt":
             unread += ["template_min_conf"]
         if self.template_backend in ("ncc", "nanotrack"):

@@ -11,7 +11,8 @@ Backends (``tracker.template_backend``):
   template in a window around the last box (main OpenCV only);
 * ``csrt``: OpenCV's discriminative correlation filter with channel and spatial reliability
   (opencv-contrib), re-initialised on the fused box when it disagrees with it (IOU below
-  ``template_fuse_min_iou``);
+  ``template_fuse_min_iou``), its box's scale found by a multi-scale NCC of a learned grey
+  template at its centre (:class:`CsrtTemplate`);
 * ``nanotrack``: bring-your-own learned layer -- OpenCV's ``TrackerNano`` (a Siamese tracker) with
   the user's NanoTrack V2 ONNX files in ``template_weights_dir``; same interface and re-init rule as
   ``csrt``, its confidence is the tracker's own classification score (``getTrackingScore``).
@@ -116,26 +117,31 @@ class NccTemplate(_Layer):
         self._learn(image, np.asarray(box, float), self.cfg.template_learn_rate)
 
 
-class CsrtTemplate(_Layer):
+class _TrackerLayer(_Layer):
+    """An OpenCV tracker (``factory()``) behind the layer: CSRT, NanoTrack.  Re-initialised on the
+    fused box when its own box disagrees with it (IOU below ``template_fuse_min_iou``)."""
+
     prior_free = True  # locate() tracks from its own state: the prior box is not read (Tracker.prepare)
 
     def __init__(self, cfg, factory):
         super().__init__(cfg)
         self._factory = factory
         self._t = None
-        self._last = None
+        self._last = None  # the layer's box
+        self._own = None
 
-    def _init(self, image, box):
+    def _init(self, image, box) -> bool:
         b = np.asarray(box, float)
         H, W = image.shape[:2]
         x0, y0 = max(0, int(round(b[0]))), max(0, int(round(b[1])))
         x1, y1 = min(W, int(round(b[0] + b[2]))), min(H, int(round(b[1] + b[3])))
         if x1 - x0 < 2 or y1 - y0 < 2:
-            return
+            return False
         self._t = self._factory()
         self._t.init(image, (x0, y0, x1 - x0, y1 - y0))
         self._last = np.array([x0, y0, x1 - x0, y1 - y0], float)
         self.ready = True
+        return True
 
     def start(self, image, box):
         self.ready = False
@@ -145,18 +151,126 @@ class CsrtTemplate(_Layer):
         ok, b = self._t.update(image)
         if not ok:
             return None, 0.0
-        self._last = np.asarray(b, float)
+        self._own = np.asarray(b, float)  # the tracker's own box
+        self._last = self._box(image, self._own)
         return self._last.copy(), self._confidence()
+
+    def _box(self, image, own) -> np.ndarray:
+        """The layer's box from the tracker's own box ``own`` on ``image``."""
+        return own
 
     def _confidence(self) -> float:
         return 1.0  # CSRT reports success or failure only
 
-    def learn(self, image, box):
+    def learn(self, image, box) -> bool:
+        """-> whether the tracker was restarted on ``box``."""
         if _iou(self._last, box) < self.cfg.template_fuse_min_iou:  # it lost the target: restart it there
             self._init(image, box)
+            return True
+        return False
 
 
-class NanoTemplate(CsrtTemplate):
+class CsrtTemplate(_TrackerLayer):
+    """OpenCV's CSRT behind the template layer, the scale of its box found from the pixels.
+
+    CSRT places the target well but its own scale search does not follow a target whose size and
+    looks change together (BMX3: the rider shrinks 222 -> 54 px while turning, CSRT's box stays up
+    to 2.2x too large).  So the layer's box is CSRT's box scaled about its centre by ``exp(g)``: on
+    every frame a grey template of the layer's box and its surround (``CONTEXT`` box sizes, at
+    ``SIDE`` px per box side of equal area, learned at ``template_learn_rate`` from the layer's own
+    box) is compared (NCC) with the patches at CSRT's centre at the sizes ``exp(g + k ln
+    SCALE_STEP)``, k = -2..2, and g moves to the best one (a parabola through the peak and its
+    neighbours gives the sub-step; at most 4 % a frame).  The surround and the area-sized template
+    are what keep the scale off a part: a box-only template 32 px on its long side (5 px wide on the
+    simulator's walker) matched as well a little smaller on the walker's plain interior, its box
+    shrank to 0.6 of the walker and the drone closed in (orbit seed 1).  The
+    proposals' sizes do not move g: measured from them (not landed, 4f2953a) the scaled box agreed
+    with ever larger proposals, whose sizes raised the scale (Jogging-1: 2.9x the jogger, a box
+    around both joggers).  An agreeing proposal is blended with the layer's box (``_Layer.fuse``).
+    A re-initialisation starts g and the template again.
+
+    g is never above 0: the pixels shrink CSRT's box, never grow it.  A box too large is the one
+    the proposals follow: an agreeing proposal is completed to the template's box
+    (``scoring.gather_parts``), so a CSRT box that lags a receding target grows the estimate to
+    ~1.5x the target (simulator park-run / light seed 9); a box too small only leaves a part
+    uncompleted, and the proposals' blend and CSRT's restart still grow it.  And the learned
+    template drifts upwards on an articulated target, where CSRT's own scale holds (Jogging-1:
+    CSRT 1.0x the jogger, the scaled box 2.8x after 200 frames)."""
+
+    SIDE = 32  # the scale template's side at the box's area, sqrt(w h) (px): a thin walker keeps its width
+    CONTEXT = 1.5  # the compared patches span 1.5 box sizes about the centre: the target's edges are in them
+    SCALE_STEP = 1.02  # between the compared sizes (CSRT's own scale step)
+    SCALE_STEPS = (-2, -1, 0, 1, 2)
+
+    def __init__(self, cfg, factory):
+        super().__init__(cfg, factory)
+        self._change = 0.0  # g: the log size correction of CSRT's box
+        self._tmpl = None
+
+    def _init(self, image, box) -> bool:
+        if not super()._init(image, box):
+            return False
+        self._change = 0.0
+        b = self._last
+        k = self.SIDE / np.sqrt(b[2] * b[3])
+        self._size = (max(4, int(round(b[2] * k))), max(4, int(round(b[3] * k))))
+        self._tmpl = self._patch(_gray(image), b)
+        return True
+
+    def _patch(self, gray, box) -> np.ndarray:
+        x, y, w, h = box
+        m = self.CONTEXT
+        x, y, w, h = x + w / 2 - m * w / 2, y + h / 2 - m * h / 2, m * w, m * h
+        tw, th = self._size
+        sx, sy = tw / max(w, 1.0), th / max(h, 1.0)
+        M = np.array([[sx, 0, -x * sx], [0, sy, -y * sy]], np.float32)
+        return cv2.warpAffine(gray, M, (tw, th), flags=cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+
+    def _box(self, image, own) -> np.ndarray:
+        gray = _gray(image)
+        d = float(np.log(self.SCALE_STEP))
+        steps = np.asarray(self.SCALE_STEPS, float)
+        c = own[:2] + own[2:] / 2
+        score = []
+        for k in steps:
+            size = own[2:] * float(np.exp(self._change + k * d))
+            p = self._patch(gray, np.r_[c - size / 2, size])
+            score.append(float(cv2.matchTemplate(p, self._tmpl, cv2.TM_CCOEFF_NORMED)[0, 0]))
+        score = np.array(score)
+        i = int(np.argmax(score))
+        step = float(steps[i])
+        if 0 < i < len(score) - 1:
+            den = score[i - 1] - 2 * score[i] + score[i + 1]
+            if den < 0:
+                step += 0.5 * (score[i - 1] - score[i + 1]) / den
+        # g <= 0: the pixels only shrink CSRT's box (see the class docstring)
+        self._change = min(self._change + step * d, 0.0)
+        return _scaled(own, self._change)
+
+    def learn(self, image, box) -> bool:
+        if super().learn(image, box):
+            return True
+        r = self.cfg.template_learn_rate
+        self._tmpl = (1 - r) * self._tmpl + r * self._patch(_gray(image), self._last)
+        return False
+
+
+def _gray(image) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+
+
+def _scaled(box, log_scale: float) -> np.ndarray:
+    """``box`` scaled about its centre by ``exp(log_scale)``."""
+    b = np.asarray(box, float)
+    if log_scale == 0.0:
+        return b.copy()
+    size = b[2:] * float(np.exp(log_scale))
+    c = b[:2] + b[2:] / 2
+    return np.array([c[0] - size[0] / 2, c[1] - size[1] / 2, size[0], size[1]])
+
+
+class NanoTemplate(_TrackerLayer):
     """``cv2.TrackerNano`` behind the CSRT layer's interface; build it with :func:`nanotrack_factory`.
 
     A learned Siamese tracker places the target more precisely than the loose proposals (their
