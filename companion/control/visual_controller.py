@@ -149,7 +149,7 @@ class VisualController:
         step's (height above ground, its source); unknown height: unchanged (info says so)."""
         g = self.cfg.altitude
         h, src = height
-        vz = getattr(imu, "vz_ned_mps", None)
+        vz = imu.vz_ned_mps
         info["height_m"], info["height_source"] = h, src
         if h is None:
             info["altitude_guard"] = "no height"
@@ -373,7 +373,7 @@ class VisualController:
         R_frd_ned = quat_to_rot(q)
         R_enu = rot_frd_ned_to_flu_enu(R_frd_ned)
         # height above ground, once per step: the stand-off's ground range and the altitude guard
-        height = altitude.height_above_ground_m(getattr(imu, "z_ned_m", None), getattr(imu, "distance_bottom_m", None),
+        height = altitude.height_above_ground_m(imu.z_ned_m, imu.distance_bottom_m,
                                                 tilt_rad(q))
         psi = yaw_of_rot(R_enu)
         eps = self._elevation(box)
