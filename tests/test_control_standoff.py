@@ -7,7 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.config import load_profile
-from companion.control.standoff import LogSizeFilter, StandoffRegulator
+from companion.control.sizefilter import LogSizeFilter
+from companion.control.standoff import StandoffRegulator
 
 IND = load_profile("indoor").controller.standoff
 OUT = load_profile("outdoor").controller.standoff
