@@ -215,13 +215,17 @@ class VisualController:
         ds_y = 0.0 if restart else law.setpoint_rate(self.camera, roll, theta_frd, gyro, eps)
         return -dp_x, ds_y - dp_y
 
+    def _centre_ray_ned(self, box: np.ndarray, R_frd_ned: np.ndarray) -> np.ndarray:
+        """The (unnormalised) NED ray through the box's centre: the line of sight to the target."""
+        return pixel_ray_ned(float(box[0] + 0.5 * box[2]), float(box[1] + 0.5 * box[3]), self.camera, R_frd_ned)
+
     def _closing_speed(self, box: np.ndarray, R_frd_ned: np.ndarray, imu: ImuSample) -> float | None:
         """PX4's velocity along the ray through the box's centre (m/s, + towards it): a static
         target's range shrinks at this rate.  None when PX4 reports no full velocity."""
         v = (imu.vx_ned_mps, imu.vy_ned_mps, imu.vz_ned_mps)
         if any(x is None or not math.isfinite(x) for x in v):
             return None
-        ray = pixel_ray_ned(float(box[0] + 0.5 * box[2]), float(box[1] + 0.5 * box[3]), self.camera, R_frd_ned)
+        ray = self._centre_ray_ned(box, R_frd_ned)
         return float(np.dot(np.asarray(v, dtype=float), ray) / np.linalg.norm(ray))
 
     def _push(self, estimate: TargetEstimate, state, box: np.ndarray, t_s: float, sc: float, eps: float,
@@ -264,8 +268,7 @@ class VisualController:
                 info.update(sinfo)
                 if self.coast is not None:  # the range and line of sight a coast may not advance past
                     self.coast.tracked(self.standoff.standoff_m() / sinfo["standoff_rho"], self.standoff.standoff_m(),
-                                       pixel_ray_ned(float(box[0] + 0.5 * box[2]), float(box[1] + 0.5 * box[3]),
-                                                     self.camera, R_frd_ned))
+                                       self._centre_ray_ned(box, R_frd_ned))
                 # a fixed camera pitches with the push: bound it so the box stays in the view
                 half_box = math.atan2(0.5 * float(box[3]), self.camera.fy_px)
                 th = (0.5 * self.camera.vertical_fov_rad() - half_box - math.radians(cfg.standoff.view_margin_deg)

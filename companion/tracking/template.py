@@ -86,7 +86,7 @@ class NccTemplate(_Layer):
     def _learn(self, image, box, rate):
         if not np.all(np.isfinite(box)) or box[2] < 1 or box[3] < 1:
             return
-        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        gray = _gray(image)
         if self._tmpl is None:
             k = self.SIDE / max(box[2], box[3])
             self._size = (max(4, int(round(box[2] * k))), max(4, int(round(box[3] * k))))
@@ -95,7 +95,7 @@ class NccTemplate(_Layer):
 
     def locate(self, image, prior_box):
         b = np.asarray(prior_box, float)
-        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        gray = _gray(image)
         best = (-2.0, None)
         tw, th = self._size
         for s in self.SCALES:
