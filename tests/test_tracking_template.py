@@ -337,3 +337,19 @@ def _csrt_scale_layer():
     if not hasattr(layer, "_factory"):
         pytest.skip("no CSRT in this OpenCV")
     return layer
+
+
+@pytest.mark.parametrize("box", [(300.0, 20.0, 3.0, 144.0), (20.0, 100.0, 420.0, 10.0)])
+def test_csrt_layer_refuses_a_sliver_box_and_keeps_tracking(box):
+    """OpenCV's CSRT segfaults on its first update after an init on a box of ~40:1 (the process
+    dies: in flight, the app).  The layer neither starts nor restarts on such a box: a start leaves
+    it not ready, a restart keeps the tracker it had."""
+    layer = _csrt_scale_layer()
+    img, truth = _growing(0, 1.0)
+    layer.start(img, np.array(box))
+    assert not layer.ready
+    layer.start(img, truth)
+    assert layer.ready
+    assert not layer.learn(img, np.array(box))  # not restarted there
+    b, _ = layer.locate(_growing(1, 1.0)[0], None)  # the process is alive and the layer on the target
+    assert iou_one_to_many(b, truth[None])[0] >= 0.5

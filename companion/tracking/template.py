@@ -122,6 +122,10 @@ class _TrackerLayer(_Layer):
     fused box when its own box disagrees with it (IOU below ``template_fuse_min_iou``)."""
 
     prior_free = True  # locate() tracks from its own state: the prior box is not read (Tracker.prepare)
+    # A box longer than this many times its width (or wider than tall) is refused: no target of
+    # ours is, and OpenCV's CSRT segfaults in its first update after an init on one of ~40:1
+    # (3 x 144 px, 10 x 420 px; OpenCV 4.x) -- the process dies, in flight the app with it.
+    MAX_ASPECT = 20.0
 
     def __init__(self, cfg, factory):
         super().__init__(cfg)
@@ -135,7 +139,7 @@ class _TrackerLayer(_Layer):
         H, W = image.shape[:2]
         x0, y0 = max(0, int(round(b[0]))), max(0, int(round(b[1])))
         x1, y1 = min(W, int(round(b[0] + b[2]))), min(H, int(round(b[1] + b[3])))
-        if x1 - x0 < 2 or y1 - y0 < 2:
+        if x1 - x0 < 2 or y1 - y0 < 2 or max(x1 - x0, y1 - y0) > self.MAX_ASPECT * min(x1 - x0, y1 - y0):
             return False
         self._t = self._factory()
         self._t.init(image, (x0, y0, x1 - x0, y1 - y0))
@@ -165,8 +169,7 @@ class _TrackerLayer(_Layer):
     def learn(self, image, box) -> bool:
         """-> whether the tracker was restarted on ``box``."""
         if _iou(self._last, box) < self.cfg.template_fuse_min_iou:  # it lost the target: restart it there
-            self._init(image, box)
-            return True
+            return self._init(image, box)
         return False
 
 
