@@ -9,7 +9,7 @@ from pydantic import Field, model_validator
 from companion.config._base import NonNeg, Pos, Unit, _Section
 
 # --------------------------------------------------------------------------- tracker
-# the tracker.csrt_* fields -> the cv2.TrackerCSRT_Params attribute each sets (tracking/template.py)
+# the tracker.csrt_* fields -> the cv2.TrackerCSRT_Params attribute each sets (tracking/cv_trackers.py, csrt_factory)
 CSRT_PARAMS = {"csrt_admm_iterations": "admm_iterations", "csrt_use_segmentation": "use_segmentation"}
 
 
