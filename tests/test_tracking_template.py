@@ -353,3 +353,17 @@ def test_csrt_layer_refuses_a_sliver_box_and_keeps_tracking(box):
     assert not layer.learn(img, np.array(box))  # not restarted there
     b, _ = layer.locate(_growing(1, 1.0)[0], None)  # the process is alive and the layer on the target
     assert iou_one_to_many(b, truth[None])[0] >= 0.5
+
+
+def test_csrt_layer_refusing_a_box_at_the_corner_is_no_start_not_an_exception():
+    """OpenCV's CSRT raises (its padding is empty) on a 2 x 3 px box at the frame's corner, a box
+    the size checks pass: the layer does not start, and a restart there keeps the tracker it had."""
+    layer = _csrt_scale_layer()
+    img = np.random.default_rng(0).integers(0, 255, (544, 960, 3), dtype=np.uint8)
+    corner = np.array([958.1, 541.0, 12.5, 13.1])
+    layer.start(img, corner)
+    assert not layer.ready
+    layer.start(img, np.array([400.0, 200.0, 40.0, 60.0]))
+    assert layer.ready and not layer.learn(img, corner)
+    box, _ = layer.locate(img, None)
+    assert iou_one_to_many(box, np.array([[400.0, 200.0, 40.0, 60.0]]))[0] >= 0.5

@@ -37,8 +37,14 @@ class _TrackerLayer(_Layer):
         x1, y1 = min(W, int(round(b[0] + b[2]))), min(H, int(round(b[1] + b[3])))
         if x1 - x0 < 2 or y1 - y0 < 2 or max(x1 - x0, y1 - y0) > self.MAX_ASPECT * min(x1 - x0, y1 - y0):
             return False
-        self._t = self._factory()
-        self._t.init(image, (x0, y0, x1 - x0, y1 - y0))
+        t = self._factory()
+        try:
+            t.init(image, (x0, y0, x1 - x0, y1 - y0))
+        except cv2.error:
+            # OpenCV refuses some boxes its size checks pass (CSRT: 2 x 3 px at the frame's corner,
+            # its padding is empty): no start there, and the tracker the layer had stays
+            return False
+        self._t = t
         self._last = np.array([x0, y0, x1 - x0, y1 - y0], float)
         self.ready = True
         return True
@@ -48,7 +54,10 @@ class _TrackerLayer(_Layer):
         self._init(image, box)
 
     def locate(self, image, prior_box):
-        ok, b = self._t.update(image)
+        try:
+            ok, b = self._t.update(image)
+        except cv2.error:  # a failed update is a lost target for this frame, not a failed tracker
+            return None, 0.0
         if not ok:
             return None, 0.0
         self._own = np.asarray(b, float)  # the tracker's own box
