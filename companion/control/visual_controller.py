@@ -51,13 +51,12 @@ import math
 
 import numpy as np
 
-from companion.control import altitude, law
+from companion.control import altitude, law, push
 from companion.control.coast import CoastAdvance
 from companion.control.law import _clip
-from companion.control.standoff import StandoffRegulator, ground_range_m, pixel_ray_ned
+from companion.control.standoff import StandoffRegulator, pixel_ray_ned
 from companion.control.timing import PerceptionTiming
 from companion.frames import (
-    GRAVITY_MPS2,
     PinholeCamera,
     euler_zyx_from_quat,
     quat_from_euler_zyx,
@@ -251,18 +250,8 @@ class VisualController:
         else:
             self._coast_start = None
             if self.mode == "standoff":
-                mb = estimate.measured_box_xywh_px
-                mb = np.asarray(mb, dtype=float) if mb is not None else box
-                h_px = float(mb[3]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[3] > 0) else float(box[3])
-                key = estimate.frame_seq if estimate.frame_seq >= 0 else tuple(np.round(mb, 3))
-                w_px = float(mb[2]) if (mb.shape == (4,) and np.all(np.isfinite(mb)) and mb[2] > 0) else None
-                d_g = d_g_far = None
-                if cfg.standoff.ground_range and float(box[1] + box[3]) < self.camera.height_px - 1.0:  # feet in the view
-                    u_px, v_px = float(box[0] + 0.5 * box[2]), float(box[1] + box[3])
-                    d_g = ground_range_m(u_px, v_px, self.camera, R_frd_ned, height[0])
-                    if cfg.standoff.carry_ground_range:  # the bottom size_noise_px higher: the farthest it may be
-                        d_g_far = ground_range_m(u_px, v_px - cfg.standoff.size_noise_px, self.camera, R_frd_ned,
-                                                 height[0])
+                h_px, w_px, key = push.measured_size(estimate, box)
+                d_g, d_g_far = push.ground_ranges(cfg.standoff, self.camera, box, R_frd_ned, height[0])
                 a_bar, sinfo = self.standoff.step(t_s, h_px, key, w_px, bound_scale=sc, range_ground_m=d_g,
                                                   range_ground_far_m=d_g_far)
                 info.update(sinfo)
@@ -270,10 +259,7 @@ class VisualController:
                     self.coast.tracked(self.standoff.standoff_m() / sinfo["standoff_rho"], self.standoff.standoff_m(),
                                        self._centre_ray_ned(box, R_frd_ned))
                 # a fixed camera pitches with the push: bound it so the box stays in the view
-                half_box = math.atan2(0.5 * float(box[3]), self.camera.fy_px)
-                th = (0.5 * self.camera.vertical_fov_rad() - half_box - math.radians(cfg.standoff.view_margin_deg)
-                      + math.radians(self.camera.mount_pitch_deg) - eps)  # the target sits mu - eps above the axis
-                a_view = GRAVITY_MPS2 * math.tan(max(th, math.radians(3.0)))
+                a_view = push.view_push_max_mps2(self.camera, box, cfg.standoff.view_margin_deg, eps)
                 a_bar = min(a_bar, a_view)
                 info["a_view_max_mps2"] = a_view
             else:
