@@ -367,3 +367,20 @@ def test_csrt_layer_refusing_a_box_at_the_corner_is_no_start_not_an_exception():
     assert layer.ready and not layer.learn(img, corner)
     box, _ = layer.locate(img, None)
     assert iou_one_to_many(box, np.array([[400.0, 200.0, 40.0, 60.0]]))[0] >= 0.5
+
+
+@needs_nano
+def test_nanotrack_layer_refusing_a_sliver_restart_keeps_its_tracker_and_its_scale():
+    """As CSRT's: a restart on a box no target has is refused (learn says so), and the layer keeps
+    the tracker it had with the proposals' scale ratio it had measured."""
+    layer = build_template_layer(_nano_cfg(NANO))
+    big = lambda x, y: cv2.resize(_image(x, y), (640, 480), interpolation=cv2.INTER_NEAREST)  # noqa: E731
+    layer.start(big(100, 100), np.array([200.0, 200.0, 40.0, 60.0]))
+    box, conf = layer.locate(big(100, 100), None)
+    layer.fuse(np.array([195.0, 195.0, 50.0, 70.0]), box, conf, True)  # an agreeing, larger proposal
+    ratio = layer._log_scale
+    assert ratio is not None
+    assert layer.learn(big(100, 100), np.array([400.0, 20.0, 3.0, 144.0])) is False
+    assert layer._log_scale == ratio
+    assert layer.learn(big(100, 100), np.array([400.0, 300.0, 40.0, 60.0])) is True  # a real box: restarted
+    assert layer._log_scale is None

@@ -184,9 +184,11 @@ class NanoTemplate(_TrackerLayer):
         super().__init__(cfg, factory)
         self._log_scale = None  # low-passed log(proposal size / template size); None = not measured yet
 
-    def _init(self, image, box):
-        super()._init(image, box)
+    def _init(self, image, box) -> bool:
+        if not super()._init(image, box):
+            return False  # not restarted: the tracker it had keeps its scale ratio too
         self._log_scale = None
+        return True
 
     def _scaled(self, tmpl_box) -> np.ndarray:
         t = np.asarray(tmpl_box, float)

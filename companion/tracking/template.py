@@ -22,7 +22,6 @@ start-up, never in flight) when ``nanotrack``'s folder is missing, holds no usab
 or the pair does not load and run in OpenCV.
 """
 
-
 from __future__ import annotations
 
 import cv2
